@@ -1,0 +1,1 @@
+"""glob3r_ns.dataparsers"""
