@@ -219,13 +219,17 @@ class Tracks:
     def subset(self, keep: np.ndarray) -> Tracks:
         """Observations where ``keep`` (O,) bool is true; points re-indexed densely, points with
         fewer than two remaining observations dropped."""
+        return self.subset_with_index(keep)[0]
+
+    def subset_with_index(self, keep: np.ndarray) -> tuple[Tracks, np.ndarray]:
+        """``subset(keep)`` and the (P_new,) old id of each remaining point (to index point arrays)."""
         image_ids, point_ids = self.image_ids[keep], self.point_ids[keep]
         uv, conf = self.uv[keep], self.confidence[keep]
         counts = np.bincount(point_ids, minlength=self.num_points)
         ok = counts[point_ids] >= 2
         image_ids, point_ids, uv, conf = image_ids[ok], point_ids[ok], uv[ok], conf[ok]
         uniq, new_ids = np.unique(point_ids, return_inverse=True)
-        return Tracks(image_ids, new_ids.astype(np.int64), uv, conf, int(uniq.shape[0]))
+        return Tracks(image_ids, new_ids.astype(np.int64), uv, conf, int(uniq.shape[0])), uniq
 
 
 @dataclass(frozen=True)
