@@ -1,0 +1,169 @@
+"""View graph construction, maximum spanning tree and the chained initial rotations."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+from scipy.sparse.csgraph import minimum_spanning_tree
+
+from glob3r_ns.geometry import relative_pose, so3_exp
+from glob3r_ns.types import PairMatches, Tracks, ViewGraph, ViewGraphEdge
+from glob3r_ns.view_graph import (
+    build_view_graph,
+    initial_rotations,
+    maximum_spanning_tree,
+    shared_track_counts,
+    spanning_tree_root,
+)
+
+
+def _poses(n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    return so3_exp(rng.normal(size=(n, 3)) * 1.5), rng.normal(size=(n, 3))
+
+
+def _match(i: int, j: int, R: np.ndarray, t: np.ndarray, inliers: int = 100) -> PairMatches:
+    R_ji, t_ji = relative_pose(R[i], t[i], R[j], t[j])
+    empty = np.zeros((0, 2))
+    return PairMatches(
+        i=i,
+        j=j,
+        kp_i=np.zeros(0, np.int64),
+        kp_j=np.zeros(0, np.int64),
+        uv_i=empty,
+        uv_j=empty,
+        confidence=np.zeros(0),
+        R_ji=R_ji,
+        t_ji=t_ji / np.linalg.norm(t_ji),
+        num_inliers=inliers,
+    )
+
+
+def _tracks_for_pairs(shared: dict[tuple[int, int], int]) -> Tracks:
+    """Two-view tracks: ``shared[(a, b)]`` points seen by exactly images a and b."""
+    images, points = [], []
+    p = 0
+    for (a, b), k in shared.items():
+        for _ in range(k):
+            images += [a, b]
+            points += [p, p]
+            p += 1
+    n = len(images)
+    return Tracks(np.array(images, np.int64), np.array(points, np.int64), np.zeros((n, 2)), np.ones(n), p)
+
+
+def test_shared_track_counts_counts_points_seen_by_both_images():
+    # point 0 seen by 0,1,2; point 1 by 0,1; point 2 by 2,3
+    tracks = Tracks(
+        np.array([0, 1, 2, 0, 1, 2, 3]), np.array([0, 0, 0, 1, 1, 2, 2]), np.zeros((7, 2)), np.ones(7), 3
+    )
+    counts = shared_track_counts(tracks, 5).toarray()
+    expected = np.zeros((5, 5))
+    expected[0, 1] = expected[1, 0] = 2
+    expected[0, 2] = expected[2, 0] = expected[1, 2] = expected[2, 1] = 1
+    expected[2, 3] = expected[3, 2] = 1
+    np.testing.assert_array_equal(counts, expected)
+
+
+def test_duplicated_pairs_keep_most_inliers_and_are_oriented_i_lt_j():
+    R, t = _poses(3)
+    noisy_R = so3_exp(np.array([0.0, 0.3, 0.0])) @ R[1]
+    matches = [
+        _match(0, 1, np.stack([R[0], noisy_R, R[2]]), t, inliers=50),  # wrong, fewer inliers
+        _match(1, 0, R, t, inliers=80),  # right, reversed direction, most inliers
+        _match(2, 1, R, t, inliers=30),  # only estimate of pair (1, 2), reversed
+    ]
+    tracks = _tracks_for_pairs({(0, 1): 5, (1, 2): 3})
+    graph = build_view_graph(matches, tracks, 3)
+    assert [(e.i, e.j) for e in graph.edges] == [(0, 1), (1, 2)]
+    for e in graph.edges:
+        R_ji, t_ji = relative_pose(R[e.i], t[e.i], R[e.j], t[e.j])
+        np.testing.assert_allclose(e.R_ji, R_ji, atol=1e-12)
+        np.testing.assert_allclose(e.t_ji, t_ji / np.linalg.norm(t_ji), atol=1e-12)
+    assert graph.edges[0].num_inliers == 80 and graph.edges[0].weight == 5.0
+    assert graph.edges[1].num_inliers == 30 and graph.edges[1].weight == 3.0
+
+
+def test_largest_component_kept_and_others_reported():
+    R, t = _poses(9)
+    pairs = [(0, 1), (1, 2), (2, 3), (3, 4), (0, 4), (5, 6), (7, 8)]
+    matches = [_match(a, b, R, t) for a, b in pairs]
+    tracks = _tracks_for_pairs({p: 10 for p in pairs})
+    # image 9 exists but is never matched
+    graph = build_view_graph(matches, tracks, 10)
+    np.testing.assert_array_equal(np.flatnonzero(graph.component), [0, 1, 2, 3, 4])
+    assert sorted(graph.dropped_components) == [[5, 6], [7, 8], [9]]
+    assert {(e.i, e.j) for e in graph.edges} == {(0, 1), (1, 2), (2, 3), (3, 4), (0, 4)}
+
+
+def test_pairs_sharing_too_few_tracks_are_not_edges():
+    R, t = _poses(3)
+    matches = [_match(0, 1, R, t), _match(1, 2, R, t)]
+    tracks = _tracks_for_pairs({(0, 1): 20, (1, 2): 2})
+    graph = build_view_graph(matches, tracks, 3, min_shared_tracks=5)
+    assert [(e.i, e.j) for e in graph.edges] == [(0, 1)]
+    assert graph.dropped_components == [[2]]
+
+
+def test_bad_image_index_is_rejected():
+    R, t = _poses(3)
+    with pytest.raises(ValueError, match="outside"):
+        build_view_graph([_match(0, 2, R, t)], _tracks_for_pairs({(0, 2): 1}), 2)
+
+
+def _random_graph(n: int, extra: int, seed: int) -> tuple[ViewGraph, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    R, _ = _poses(n, seed)
+    pairs = {(k, k + 1) for k in range(n - 1)}
+    while len(pairs) < n - 1 + extra:
+        a, b = sorted(rng.choice(n, 2, replace=False).tolist())
+        pairs.add((a, b))
+    edges = [
+        ViewGraphEdge(a, b, R[b] @ R[a].T, np.array([1.0, 0, 0]), float(rng.integers(1, 1000)), 10)
+        for a, b in sorted(pairs)
+    ]
+    return ViewGraph(n, edges, np.ones(n, dtype=bool), []), R
+
+
+def test_maximum_spanning_tree_has_maximum_total_weight():
+    graph, _ = _random_graph(30, 60, seed=1)
+    tree = maximum_spanning_tree(graph)
+    assert len(tree) == 29
+    # reference: scipy's minimum spanning tree on (big - weight)
+    big = 1e4
+    ii = [e.i for e in graph.edges]
+    jj = [e.j for e in graph.edges]
+    M = sp.csr_matrix(([big - e.weight for e in graph.edges], (ii, jj)), shape=(30, 30))
+    ref = minimum_spanning_tree(M)
+    ref_weight = 29 * big - ref.sum()
+    assert sum(e.weight for e in tree) == pytest.approx(ref_weight)
+
+
+def test_root_is_the_image_with_most_weight():
+    edges = [
+        ViewGraphEdge(0, 1, np.eye(3), np.zeros(3), 5.0, 1),
+        ViewGraphEdge(1, 2, np.eye(3), np.zeros(3), 5.0, 1),
+        ViewGraphEdge(2, 3, np.eye(3), np.zeros(3), 50.0, 1),
+    ]
+    graph = ViewGraph(4, edges, np.ones(4, dtype=bool), [])
+    assert spanning_tree_root(graph) == 2
+
+
+def test_initial_rotations_chain_exactly_without_noise():
+    graph, R = _random_graph(40, 80, seed=2)
+    R0 = initial_rotations(graph)
+    root = spanning_tree_root(graph)
+    np.testing.assert_allclose(R0[root], np.eye(3), atol=1e-12)
+    # noise-free chaining: R0_k = R_k R_root^T for every image
+    np.testing.assert_allclose(R0, R @ R[root].T[None], atol=1e-10)
+
+
+def test_initial_rotations_identity_outside_component():
+    R, t = _poses(5)
+    matches = [_match(0, 1, R, t), _match(1, 2, R, t), _match(3, 4, R, t)]
+    graph = build_view_graph(matches, _tracks_for_pairs({(0, 1): 4, (1, 2): 4, (3, 4): 4}), 5)
+    R0 = initial_rotations(graph)
+    np.testing.assert_allclose(R0[3:], np.tile(np.eye(3), (2, 1, 1)))
+    root = spanning_tree_root(graph)
+    np.testing.assert_allclose(R0[:3], R[:3] @ R[root].T[None], atol=1e-10)
