@@ -1,0 +1,151 @@
+"""Rounds of bundle adjustment, outlier filtering and re-triangulation.
+
+Each round: bundle adjustment; drop observations whose reprojection error exceeds the round's
+threshold; drop points left with fewer than two observations or whose largest triangulation
+angle is too small (depth along the ray is then unconstrained); re-triangulate the remaining
+points linearly from their observations with the refined poses and intrinsics. A final bundle
+adjustment follows the last round. Every step returns new values (``Tracks.subset``); inputs
+are not modified.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from glob3r_ns.bundle_adjustment import BAConfig, BAResult, _pairs_within_groups, bundle_adjust
+from glob3r_ns.geometry import pixels_to_rays
+from glob3r_ns.types import Cameras, Poses, Tracks
+
+__all__ = ["RefineConfig", "RefineResult", "refine", "triangulate_tracks", "triangulation_angles_deg"]
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class RefineConfig:
+    """Options of ``refine``."""
+
+    ba: BAConfig = field(default_factory=BAConfig)
+    """Bundle adjustment options used in every round."""
+    max_error_px: tuple[float, ...] = (4.0, 2.0)
+    """Reprojection error thresholds (pixels), one per round; observations above are dropped."""
+    min_triangulation_angle_deg: float = 1.5
+    """Points whose largest angle between two observing rays is below this are dropped."""
+    retriangulate: bool = True
+    """Re-triangulate kept points linearly (from the refined cameras) after each filtering step."""
+    final_ba: bool = True
+    """Run a last bundle adjustment after the last filtering round."""
+
+
+@dataclass(frozen=True)
+class RefineResult:
+    """Refined reconstruction.
+
+    points: (P, 3) float64, indexed by ``tracks.point_ids``; tracks: the kept observations;
+    reprojection_error: (O,) pixels of each kept observation at the result (NaN in unregistered
+    images); point_index: (P,) index of each kept point in the input points; rounds: the BA
+    result of every bundle adjustment run, in order.
+    """
+
+    poses: Poses
+    cameras: Cameras
+    points: np.ndarray
+    tracks: Tracks
+    reprojection_error: np.ndarray
+    point_index: np.ndarray
+    rounds: list[BAResult]
+
+
+def _world_rays(
+    poses: Poses, cameras: Cameras, camera_of_image: np.ndarray, tracks: Tracks
+) -> tuple[np.ndarray, np.ndarray]:
+    """(O, 3) unit observation rays in world coordinates and (O, 3) camera centres."""
+    rays = np.zeros((tracks.num_observations, 3))
+    cam = np.asarray(camera_of_image)[tracks.image_ids]
+    for c in np.unique(cam):
+        sel = cam == c
+        rays[sel] = pixels_to_rays(tracks.uv[sel], cameras.params[c])
+    R = poses.R[tracks.image_ids]
+    return np.einsum("oji,oj->oi", R, rays), poses.centers[tracks.image_ids]
+
+
+def triangulate_tracks(
+    poses: Poses, cameras: Cameras, camera_of_image: np.ndarray, tracks: Tracks
+) -> np.ndarray:
+    """(P, 3) least-squares ray intersection of every point from its observations (vectorised
+    ``geometry.triangulate_dlt``; distortion removed through ``pixels_to_rays``)."""
+    d, c = _world_rays(poses, cameras, camera_of_image, tracks)
+    A = np.eye(3)[None] - d[:, :, None] * d[:, None, :]
+    A_sum = np.zeros((tracks.num_points, 3, 3))
+    b_sum = np.zeros((tracks.num_points, 3))
+    np.add.at(A_sum, tracks.point_ids, A)
+    np.add.at(b_sum, tracks.point_ids, np.einsum("oij,oj->oi", A, c))
+    return np.linalg.solve(A_sum + 1e-12 * np.eye(3), b_sum[..., None])[..., 0]
+
+
+def triangulation_angles_deg(points: np.ndarray, poses: Poses, tracks: Tracks) -> np.ndarray:
+    """(P,) largest angle in degrees between the rays from two observing camera centres to a point."""
+    v = points[tracks.point_ids] - poses.centers[tracks.image_ids]
+    v /= np.linalg.norm(v, axis=1, keepdims=True) + 1e-300
+    order = np.argsort(tracks.point_ids, kind="stable")
+    a, b = _pairs_within_groups(order, tracks.point_ids[order])
+    cos = np.clip(np.einsum("oi,oi->o", v[a], v[b]), -1.0, 1.0)
+    best = np.zeros(tracks.num_points)
+    np.maximum.at(best, tracks.point_ids[a], np.degrees(np.arccos(cos)))
+    return best
+
+
+def refine(
+    poses: Poses,
+    cameras: Cameras,
+    camera_of_image: np.ndarray,
+    points: np.ndarray,
+    tracks: Tracks,
+    config: RefineConfig = RefineConfig(),
+) -> RefineResult:
+    """Alternate bundle adjustment with outlier filtering and re-triangulation (see module doc).
+
+    points (P, 3) are indexed by ``tracks.point_ids``; returns new values.
+    """
+    point_index = np.arange(tracks.num_points)
+    rounds: list[BAResult] = []
+    registered = np.asarray(poses.registered, bool)
+    for threshold in config.max_error_px:
+        res = bundle_adjust(poses, cameras, camera_of_image, points, tracks, config.ba)
+        rounds.append(res)
+        poses, cameras, points = res.poses, res.cameras, res.points
+        err = np.linalg.norm(res.residuals, axis=1)
+        keep = registered[tracks.image_ids] & (err <= threshold)
+        tracks, old = tracks.subset_with_index(keep)
+        points, point_index = points[old], point_index[old]
+        angles = triangulation_angles_deg(points, poses, tracks)
+        ok = angles >= config.min_triangulation_angle_deg
+        tracks, old = tracks.subset_with_index(ok[tracks.point_ids])
+        points, point_index = points[old], point_index[old]
+        if config.retriangulate and tracks.num_points > 0:
+            points = triangulate_tracks(poses, cameras, camera_of_image, tracks)
+        log.info(
+            "refine: round at %.2f px kept %d observations of %d points (cost %.4g -> %.4g)",
+            threshold,
+            tracks.num_observations,
+            tracks.num_points,
+            res.initial_cost,
+            res.final_cost,
+        )
+    if config.final_ba or not rounds:
+        res = bundle_adjust(poses, cameras, camera_of_image, points, tracks, config.ba)
+        rounds.append(res)
+        poses, cameras, points = res.poses, res.cameras, res.points
+        err = np.linalg.norm(res.residuals, axis=1)
+    else:
+        err = _errors(poses, cameras, camera_of_image, points, tracks, config.ba)
+    return RefineResult(poses, cameras, points, tracks, err, point_index, rounds)
+
+
+def _errors(poses, cameras, camera_of_image, points, tracks, ba: BAConfig) -> np.ndarray:
+    """(O,) reprojection errors in pixels without changing anything (a zero-iteration BA)."""
+    res = bundle_adjust(poses, cameras, camera_of_image, points, tracks, replace(ba, max_iterations=0))
+    return np.linalg.norm(res.residuals, axis=1)

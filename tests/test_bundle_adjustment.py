@@ -1,0 +1,402 @@
+"""Bundle adjustment on random synthetic scenes: convergence to the truth, robust loss, gauge,
+monotone cost, dtype / device agreement, and the fast paths against plain references
+(analytic Jacobians vs autograd, Schur-complement step vs the dense normal equations).
+
+``make_scene`` / ``perturb`` are also used by tests/test_refinement.py and benchmarks/bench_ba.py.
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+import torch
+
+from glob3r_ns.bundle_adjustment import (
+    BAConfig,
+    _build_problem,
+    _cost,
+    _residuals,
+    _solve_step,
+    bundle_adjust,
+    project_with_jacobians,
+    robust_loss,
+)
+from glob3r_ns.geometry import project, rotation_angle_deg, so3_exp, umeyama
+from glob3r_ns.types import CameraModel, Cameras, Poses, Tracks
+
+torch.set_num_threads(1)
+
+# ----------------------------------------------------------------------------------------------
+# Synthetic scenes: cameras on a circle looking at the centre (cam_from_world, OpenCV axes),
+# points in front of each camera, each point observed by up to ``views_per_point`` nearby cameras.
+
+
+@dataclass(frozen=True)
+class Scene:
+    poses: Poses
+    cameras: Cameras
+    camera_of_image: np.ndarray
+    points: np.ndarray  # (P, 3) true points
+    tracks: Tracks  # noisy observations
+    extent: float  # diameter of the camera centres
+
+
+def _look_at(centre: np.ndarray, target: np.ndarray) -> np.ndarray:
+    z = target - centre
+    z /= np.linalg.norm(z)
+    x = np.cross(np.array([0.0, 0.0, 1.0]), z)
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    return np.stack([x, y, z])  # rows: camera axes in world -> cam_from_world rotation
+
+
+def make_scene(
+    num_images: int = 12,
+    points_per_image: int = 40,
+    views_per_point: int = 8,
+    noise_px: float = 0.5,
+    k1: float = 0.0,
+    model: CameraModel = CameraModel.SIMPLE_RADIAL,
+    seed: int = 0,
+) -> Scene:
+    rng = np.random.default_rng(seed)
+    W, H, f = 640, 480, 500.0
+    params = np.array([[f, f, W / 2, H / 2, k1, 0.0, 0.0, 0.0]])
+    radius = max(6.0, 0.4 * num_images)
+    ang = 2 * np.pi * np.arange(num_images) / num_images
+    centres = np.stack([radius * np.cos(ang), radius * np.sin(ang), 0.5 * rng.standard_normal(num_images)], 1)
+    R = np.stack([_look_at(c, rng.normal(0, 0.5, 3)) for c in centres])
+    R = so3_exp(rng.normal(0, 0.03, (num_images, 3))) @ R
+    t = -np.einsum("nij,nj->ni", R, centres)
+    P = num_images * points_per_image
+    home = np.repeat(np.arange(num_images), points_per_image)
+    uv0 = np.stack([rng.uniform(40, W - 40, P), rng.uniform(40, H - 40, P)], 1)
+    rays = np.stack([(uv0[:, 0] - W / 2) / f, (uv0[:, 1] - H / 2) / f, np.ones(P)], 1)
+    depth = rng.uniform(0.3, 0.8, P) * radius
+    X = np.einsum("nji,nj->ni", R[home], rays * depth[:, None]) + centres[home]
+    # candidate cameras by index distance from the home camera; keep the first visible ones
+    offsets = np.r_[0, np.stack([np.arange(1, num_images), -np.arange(1, num_images)], 1).reshape(-1)]
+    offsets = offsets[: min(4 * views_per_point, offsets.shape[0])]
+    cand = (home[:, None] + offsets[None]) % num_images  # (P, M)
+    xc = np.einsum("pmij,pj->pmi", R[cand], X) + t[cand]
+    uv = project(xc, params[0])
+    visible = (xc[..., 2] > 0.1) & (uv[..., 0] >= 0) & (uv[..., 0] < W) & (uv[..., 1] >= 0) & (uv[..., 1] < H)
+    # the same camera can come back through the wrap-around of small rings: keep its first occurrence
+    first = np.ones_like(visible)
+    for m in range(1, cand.shape[1]):
+        first[:, m] = ~(cand[:, :m] == cand[:, m : m + 1]).any(1)
+    visible &= first
+    visible &= np.cumsum(visible, 1) <= views_per_point
+    pid, mid = np.nonzero(visible)
+    uv = uv[pid, mid] + rng.normal(0, noise_px, (pid.shape[0], 2))
+    tracks = Tracks(cand[pid, mid].astype(np.int64), pid.astype(np.int64), uv, np.ones(pid.shape[0]), P)
+    keep = np.flatnonzero(np.bincount(pid, minlength=P) >= 2)
+    tracks = tracks.subset(np.ones(tracks.num_observations, bool))
+    cams = Cameras(params, np.array([[W, H]]), model)
+    extent = float(np.ptp(centres, axis=0).max())
+    poses = Poses(R, t, np.ones(num_images, bool))
+    return Scene(poses, cams, np.zeros(num_images, np.int64), X[keep], tracks, extent)
+
+
+def perturb(
+    scene: Scene,
+    rot_deg: float = 0.5,
+    centre_frac: float = 0.01,
+    point_frac: float = 0.01,
+    focal_frac: float = 0.02,
+    seed: int = 1,
+) -> tuple[Poses, Cameras, np.ndarray]:
+    """Perturbed start: poses, cameras and points."""
+    rng = np.random.default_rng(seed)
+    n = scene.poses.R.shape[0]
+    R = so3_exp(rng.normal(0, np.deg2rad(rot_deg) / np.sqrt(3), (n, 3))) @ scene.poses.R
+    c = scene.poses.centers + rng.normal(0, centre_frac * scene.extent / np.sqrt(3), (n, 3))
+    t = -np.einsum("nij,nj->ni", R, c)
+    params = scene.cameras.params.copy()
+    params[:, :2] *= 1 + focal_frac
+    params[:, 4] = 0.0
+    X = scene.points + rng.normal(0, point_frac * scene.extent / np.sqrt(3), scene.points.shape)
+    return (
+        Poses(R, t, scene.poses.registered.copy()),
+        Cameras(params, scene.cameras.sizes, scene.cameras.model),
+        X,
+    )
+
+
+# ----------------------------------------------------------------------------------------------
+# helpers
+
+
+def pose_errors(poses: Poses, truth: Scene) -> tuple[float, float]:
+    """(max rotation error deg, max centre error / extent) after similarity alignment."""
+    s, R, t = umeyama(poses.centers, truth.poses.centers)
+    centres = s * poses.centers @ R.T + t
+    centre_err = np.linalg.norm(centres - truth.poses.centers, axis=1).max() / truth.extent
+    R_rel = np.einsum("nij,nkj->nik", poses.R @ R.T, truth.poses.R)
+    return float(rotation_angle_deg(R_rel).max()), float(centre_err)
+
+
+def with_outliers(tracks: Tracks, frac: float, seed: int = 3) -> tuple[Tracks, np.ndarray]:
+    """Tracks with ``frac`` of the observations moved by 15-40 px; returns the outlier mask."""
+    rng = np.random.default_rng(seed)
+    bad = rng.random(tracks.num_observations) < frac
+    uv = tracks.uv.copy()
+    uv[bad] += rng.uniform(15, 40, (bad.sum(), 1)) * np.sign(rng.normal(size=(bad.sum(), 2)))
+    return Tracks(tracks.image_ids, tracks.point_ids, uv, tracks.confidence, tracks.num_points), bad
+
+
+@pytest.fixture(scope="module")
+def scene() -> Scene:
+    return make_scene(12, 40, noise_px=0.5, k1=-0.05, seed=0)
+
+
+# ----------------------------------------------------------------------------------------------
+# references for the fast paths
+
+
+def test_jacobians_match_autograd():
+    rng = np.random.default_rng(0)
+    n = 6
+    R = torch.tensor(so3_exp(rng.normal(0, 0.3, (n, 3))))
+    t = torch.tensor(rng.normal(0, 0.3, (n, 3)))
+    X = torch.tensor(rng.normal(0, 1, (n, 3)) + [0, 0, 5])
+    params = torch.tensor(
+        [[500.0, 480.0, 320.0, 240.0, -0.1, 0.02, 0.003, -0.002]], dtype=torch.float64
+    ).repeat(n, 1)
+    _, J_rot, J_t, J8, J_pt = project_with_jacobians(R, t, params, X)
+
+    def per_obs(f, x):
+        J = torch.autograd.functional.jacobian(lambda v: f(v).sum(0), x)  # (2, n, d): obs are independent
+        return J.permute(1, 0, 2)
+
+    # d/dw exp([w]) at w = 0 is [w]: (I + [w]) R has the same first derivative as exp([w]) R
+    from glob3r_ns.bundle_adjustment import _skew
+
+    eye = torch.eye(3, dtype=torch.float64)
+    w0 = torch.zeros(n, 3, dtype=torch.float64)
+    ref = {
+        "rot": per_obs(lambda w: project_with_jacobians((eye + _skew(w)) @ R, t, params, X, False), w0),
+        "t": per_obs(lambda v: project_with_jacobians(R, v, params, X, False), t),
+        "intr": per_obs(lambda p: project_with_jacobians(R, t, p, X, False), params),
+        "pt": per_obs(lambda v: project_with_jacobians(R, t, params, v, False), X),
+    }
+    for name, J in (("rot", J_rot), ("t", J_t), ("intr", J8), ("pt", J_pt)):
+        np.testing.assert_allclose(J.numpy(), ref[name].numpy(), rtol=1e-9, atol=1e-7, err_msg=name)
+    # and the projection itself against the numpy reference
+    uv = project_with_jacobians(R, t, params, X, False).numpy()
+    Xc = np.einsum("nij,nj->ni", R.numpy(), X.numpy()) + t.numpy()
+    np.testing.assert_allclose(uv, project(Xc, params[0].numpy()), rtol=0, atol=1e-9)
+
+
+@pytest.mark.parametrize("model", [CameraModel.SIMPLE_RADIAL, CameraModel.OPENCV])
+def test_schur_step_matches_dense_normal_equations(model):
+    sc = make_scene(5, 8, views_per_point=4, k1=-0.05, model=model, seed=2)
+    poses, cameras, X = perturb(sc)
+    # two cameras, so that the intrinsics couple across cameras as well
+    cam_of_image = np.array([0, 0, 1, 1, 1])
+    cameras = Cameras(np.repeat(cameras.params, 2, 0), np.repeat(cameras.sizes, 2, 0), model)
+    cfg = BAConfig(loss="cauchy", refine_principal_point=True)
+    dev, dt = torch.device("cpu"), torch.float64
+    prob, _, images, cams = _build_problem(poses, cameras, cam_of_image, sc.tracks, cfg, dev, dt)
+    args = [torch.tensor(a) for a in (poses.R[images], poses.t[images], cameras.params[cams], X)]
+    r, J_pose, J_intr, J_pt = _residuals(prob, *args, jacobians=True)
+    _, wr = _cost(prob, r, cfg)
+    mu = torch.tensor(1e-3, dtype=dt)
+    d_pose, d_intr, d_pt, gmax, model_dec, ok = _solve_step(prob, r, J_pose, J_intr, J_pt, wr, mu)
+    assert bool(ok)
+
+    # plain reference: the full dense Jacobian and damped normal equations
+    N, C, P, k = prob.N, prob.C, prob.P, prob.A.shape[0]
+    n = 6 * N + k * C + 3 * P
+    O = r.shape[0]
+    Jd = torch.zeros(O, 2, n, dtype=dt)
+    o = torch.arange(O)
+    for j in range(6):
+        Jd[o, :, prob.img * 6 + j] = J_pose[:, :, j]
+    for j in range(k):
+        Jd[o, :, 6 * N + prob.cam * k + j] = J_intr[:, :, j]
+    for j in range(3):
+        Jd[o, :, 6 * N + k * C + prob.pt * 3 + j] = J_pt[:, :, j]
+    Jd = Jd.reshape(2 * O, n)
+    w = wr.repeat_interleave(2)
+    H = Jd.T @ (w[:, None] * Jd)
+    b = -Jd.T @ (w * r.reshape(-1))
+    H = H + torch.diag(mu * torch.diagonal(H).clamp(1e-6, 1e32))
+    free = torch.cat(
+        [prob.pose_free.reshape(-1), prob.intr_free.reshape(-1), prob.pt_free.repeat_interleave(3)]
+    )
+    delta = torch.zeros(n, dtype=dt)
+    delta[free] = torch.linalg.solve(H[free][:, free], b[free])
+    ours = torch.cat([d_pose.reshape(-1), d_intr.reshape(-1), d_pt.reshape(-1)])
+    np.testing.assert_allclose(ours.numpy(), delta.numpy(), rtol=1e-6, atol=1e-9 * delta.abs().max().item())
+    assert ours[~free].abs().max() == 0  # gauge-held entries do not move
+    np.testing.assert_allclose(gmax.item(), b[free].abs().max().item(), rtol=1e-10)
+    Hu = Jd.T @ (w[:, None] * Jd)
+    np.testing.assert_allclose(model_dec.item(), (b @ delta - 0.5 * delta @ Hu @ delta).item(), rtol=1e-8)
+
+
+def test_robust_losses_match_definitions_and_derivatives():
+    s = torch.tensor([0.0, 0.25, 1.0, 4.0, 100.0], dtype=torch.float64, requires_grad=True)
+    a = 2.0
+    expected = {
+        "trivial": s.detach(),
+        "huber": torch.where(s <= a * a, s, 2 * a * torch.sqrt(s) - a * a).detach(),
+        "soft_l1": 2 * a * a * (torch.sqrt(1 + s / a**2) - 1),
+        "cauchy": a * a * torch.log(1 + s / a**2),
+    }
+    for name, ref in expected.items():
+        rho, drho = robust_loss(s, name, a)
+        np.testing.assert_allclose(rho.detach().numpy(), ref.detach().numpy(), rtol=1e-12, err_msg=name)
+        (grad,) = torch.autograd.grad(rho[1:].sum(), s)
+        np.testing.assert_allclose(drho[1:].detach().numpy(), grad[1:].numpy(), rtol=1e-12, err_msg=name)
+    with pytest.raises(ValueError, match="loss"):
+        robust_loss(s, "l2", 1.0)
+
+
+# ----------------------------------------------------------------------------------------------
+# behaviour on synthetic scenes
+
+
+@pytest.mark.parametrize("k1", [0.0, -0.05])
+def test_converges_to_truth(k1):
+    sc = make_scene(12, 40, noise_px=0.5, k1=k1, seed=4)
+    poses, cameras, X = perturb(sc, seed=5)
+    res = bundle_adjust(poses, cameras, sc.camera_of_image, X, sc.tracks, BAConfig(loss="cauchy"))
+    assert res.converged and res.final_cost < 0.1 * res.initial_cost
+    rot_err, centre_err = pose_errors(res.poses, sc)
+    assert rot_err < 0.05
+    assert centre_err < 1e-3
+    assert abs(res.cameras.params[0, 0] / sc.cameras.params[0, 0] - 1) < 1e-3
+    assert res.cameras.params[0, 0] == res.cameras.params[0, 1]  # SIMPLE_RADIAL: one focal
+    assert abs(res.cameras.params[0, 4] - k1) < 2e-3
+    np.testing.assert_array_equal(res.cameras.params[0, 2:4], sc.cameras.params[0, 2:4])  # pp held
+    # residuals are pixel noise: RMS close to the 0.5 px noise
+    rms = np.sqrt(np.mean(res.residuals**2))
+    assert 0.4 < rms < 0.55
+
+
+def test_robust_loss_handles_outliers(scene):
+    tracks, bad = with_outliers(scene.tracks, 0.1)
+    poses, cameras, X = perturb(scene, seed=6)
+    robust = bundle_adjust(poses, cameras, scene.camera_of_image, X, tracks, BAConfig(loss="cauchy"))
+    plain = bundle_adjust(poses, cameras, scene.camera_of_image, X, tracks, BAConfig(loss="trivial"))
+    rot_r, centre_r = pose_errors(robust.poses, scene)
+    _, centre_p = pose_errors(plain.poses, scene)
+    assert rot_r < 0.05 and centre_r < 1e-3
+    assert centre_r < 0.5 * centre_p
+    err = np.linalg.norm(robust.residuals, axis=1)
+    # outliers stand out (a few on two-view points are partly absorbed)
+    assert np.median(err[~bad]) < 1.0 and np.mean(err[bad] > 5.0) > 0.9
+
+
+def test_gauge_fixing_keeps_reference_camera(scene):
+    poses, cameras, X = perturb(scene, seed=7)
+    res = bundle_adjust(poses, cameras, scene.camera_of_image, X, scene.tracks, BAConfig())
+    np.testing.assert_array_equal(res.poses.R[0], poses.R[0])
+    np.testing.assert_array_equal(res.poses.t[0], poses.t[0])
+    # exactly one translation coordinate of the farthest camera is held (the scale)
+    far = np.argmax(np.linalg.norm(poses.centers - poses.centers[0], axis=1))
+    assert np.sum(res.poses.t[far] == poses.t[far]) == 1
+    assert (res.poses.t[1:] != poses.t[1:]).any(1).all()  # every other camera moved
+
+
+def test_cost_never_increases(scene):
+    poses, cameras, X = perturb(scene, rot_deg=1.0, seed=8)
+    tracks, _ = with_outliers(scene.tracks, 0.05)
+    costs = [
+        bundle_adjust(poses, cameras, scene.camera_of_image, X, tracks, BAConfig(max_iterations=i)).final_cost
+        for i in range(8)
+    ]
+    assert all(b <= a for a, b in itertools.pairwise(costs)), costs
+    assert costs[-1] < 0.25 * costs[0]
+
+
+def test_float32_agrees_with_float64(scene):
+    poses, cameras, X = perturb(scene, seed=9)
+    r64 = bundle_adjust(poses, cameras, scene.camera_of_image, X, scene.tracks, BAConfig())
+    r32 = bundle_adjust(poses, cameras, scene.camera_of_image, X, scene.tracks, BAConfig(dtype="float32"))
+    assert abs(r32.final_cost / r64.final_cost - 1) < 1e-3
+    np.testing.assert_allclose(r32.poses.centers, r64.poses.centers, atol=1e-4 * scene.extent)
+    np.testing.assert_allclose(r32.points, r64.points, atol=1e-4 * scene.extent)
+    np.testing.assert_allclose(r32.cameras.params, r64.cameras.params, rtol=1e-4, atol=1e-5)
+
+
+def test_unregistered_images_are_ignored(scene):
+    poses, cameras, X = perturb(scene, seed=10)
+    registered = poses.registered.copy()
+    registered[5] = False
+    poses_u = Poses(poses.R, poses.t, registered)
+    res = bundle_adjust(poses_u, cameras, scene.camera_of_image, X, scene.tracks, BAConfig())
+    in5 = scene.tracks.image_ids == 5
+    assert np.isnan(res.residuals[in5]).all() and np.isfinite(res.residuals[~in5]).all()
+    np.testing.assert_array_equal(res.poses.R[5], poses.R[5])
+    np.testing.assert_array_equal(res.poses.t[5], poses.t[5])
+    # same as dropping the image's observations
+    keep = ~in5
+    tracks = Tracks(
+        scene.tracks.image_ids[keep],
+        scene.tracks.point_ids[keep],
+        scene.tracks.uv[keep],
+        scene.tracks.confidence[keep],
+        scene.tracks.num_points,
+    )
+    ref = bundle_adjust(poses_u, cameras, scene.camera_of_image, X, tracks, BAConfig())
+    assert abs(res.final_cost - ref.final_cost) <= 1e-9 * ref.final_cost
+    np.testing.assert_allclose(res.points, ref.points, atol=1e-9)
+
+
+def test_confidence_weights_scale_the_cost(scene):
+    poses, cameras, X = perturb(scene, seed=11)
+    tr = scene.tracks
+    half = Tracks(tr.image_ids, tr.point_ids, tr.uv, 0.5 * tr.confidence, tr.num_points)
+    cfg = BAConfig(loss="trivial", max_iterations=0)
+    full = bundle_adjust(poses, cameras, scene.camera_of_image, X, tr, cfg)
+    halved = bundle_adjust(poses, cameras, scene.camera_of_image, X, half, cfg)
+    assert halved.initial_cost == pytest.approx(0.5 * full.initial_cost, rel=1e-12)
+    # cost definition: 0.5 * sum w * rho(|r|^2)
+    assert full.initial_cost == pytest.approx(0.5 * np.sum(full.residuals**2), rel=1e-12)
+
+
+def test_fixed_points_and_poses(scene):
+    poses, cameras, X = perturb(scene, seed=12)
+    res = bundle_adjust(
+        poses, cameras, scene.camera_of_image, scene.points, scene.tracks, BAConfig(fix_points=True)
+    )
+    np.testing.assert_array_equal(res.points, scene.points)
+    rot_err, centre_err = pose_errors(res.poses, scene)
+    assert rot_err < 0.05 and centre_err < 1e-3
+    res = bundle_adjust(
+        scene.poses, cameras, scene.camera_of_image, X, scene.tracks, BAConfig(fix_poses=True)
+    )
+    np.testing.assert_array_equal(res.poses.R, scene.poses.R)
+    np.testing.assert_array_equal(res.poses.t, scene.poses.t)
+    assert np.abs(res.points - scene.points).max() < 1e-2 * scene.extent
+    assert abs(res.cameras.params[0, 0] / scene.cameras.params[0, 0] - 1) < 1e-3
+
+
+def test_inputs_not_modified_and_bad_input_rejected(scene):
+    poses, cameras, X = perturb(scene, seed=13)
+    copies = [a.copy() for a in (poses.R, poses.t, cameras.params, X, scene.tracks.uv)]
+    bundle_adjust(poses, cameras, scene.camera_of_image, X, scene.tracks, BAConfig(max_iterations=3))
+    for a, b in zip(copies, (poses.R, poses.t, cameras.params, X, scene.tracks.uv)):
+        np.testing.assert_array_equal(a, b)
+    with pytest.raises(ValueError, match="points must be"):
+        bundle_adjust(poses, cameras, scene.camera_of_image, X[:-1], scene.tracks)
+    with pytest.raises(ValueError, match="loss"):
+        bundle_adjust(poses, cameras, scene.camera_of_image, X, scene.tracks, BAConfig(loss="l1"))
+
+
+@pytest.mark.cuda
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_cuda_matches_cpu(scene):
+    poses, cameras, X = perturb(scene, seed=14)
+    cpu = bundle_adjust(poses, cameras, scene.camera_of_image, X, scene.tracks, BAConfig())
+    gpu = bundle_adjust(poses, cameras, scene.camera_of_image, X, scene.tracks, BAConfig(device="cuda"))
+    assert gpu.iterations == cpu.iterations
+    assert abs(gpu.final_cost / cpu.final_cost - 1) < 1e-9
+    np.testing.assert_allclose(gpu.points, cpu.points, atol=1e-8 * scene.extent)
+    np.testing.assert_allclose(gpu.poses.t, cpu.poses.t, atol=1e-8 * scene.extent)
+    np.testing.assert_allclose(gpu.cameras.params, cpu.cameras.params, rtol=1e-9)
