@@ -1,0 +1,443 @@
+"""Classical frontend: SIFT features, mutual-NN + ratio matching, RANSAC two-view geometry.
+
+Per image (cached for the whole run, so keypoint ids are stable across windows): OpenCV SIFT
+keypoints and RootSIFT descriptors. Keypoint id = index into that image's feature list.
+Pixel coordinates: OpenCV puts the top-left pixel centre at (0, 0); we add 0.5 at extraction so
+everything downstream uses the COLMAP convention (top-left pixel centre at (0.5, 0.5)).
+
+Per pair (cached too): mutual nearest neighbours with Lowe's ratio test (one torch matmul of
+descriptors), then a fundamental matrix by USAC-MAGSAC (or, with known intrinsics, an essential
+matrix on normalised rays). A pair is kept with at least ``min_inliers`` inliers that are at least
+``min_inlier_ratio`` of the putative matches. Match confidence = 1 - (d1 / d2)^2 from the ratio
+test (1 for perfectly distinctive matches, 0 at ratio 1).
+
+Intrinsics: with ``ImageSet.known_cameras`` they are used as given. Otherwise one focal per camera
+is self-calibrated (``calibration.estimate_shared_focal``) from the F matrices of every verified
+pair seen so far between images of that camera (principal point at the image centre); the
+estimate is refreshed at each window and returned in ``WindowPrediction.priors[frame].K``.
+
+Relative pose: E = K_j^T F K_i, decomposed with OpenCV ``recoverPose`` (cheirality) on the
+inliers; only cheirality-consistent inliers are returned. Low-parallax / pure-rotation pairs
+(median rotation-compensated ray angle below ``min_parallax_deg``) are flagged by returning a
+zero translation ``t_ji = (0, 0, 0)`` (direction unknown) and a rotation from the homography,
+R = K_j^-1 H K_i projected to SO(3), which is the exact model for a rotating camera.
+
+Pairing: in a keyframe window every keyframe is matched to every other frame of the window;
+keyframes follow ``windows.select_keyframes`` with this frontend's coverage: the fraction of the
+frame's feature-holding grid cells (``coverage_grid`` x ``coverage_grid``) that contain a verified
+match into the keyframes chosen so far (a spatial version of "fraction of the frame's features
+matched", independent of the number of features). In an exhaustive window all pairs are matched
+and every frame is a keyframe.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from typing import Literal
+
+import cv2
+import numpy as np
+import torch
+
+from glob3r_ns.calibration import estimate_shared_focal
+from glob3r_ns.geometry import project_to_so3
+from glob3r_ns.types import FramePrior, ImageSet, PairMatches, Window, WindowPrediction
+from glob3r_ns.windows import select_keyframes
+
+__all__ = ["ClassicalFrontend", "ClassicalFrontendConfig", "Features", "PairGeometry"]
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class ClassicalFrontendConfig:
+    """Settings of the classical (SIFT + RANSAC) frontend."""
+
+    max_features: int = 3000
+    """Most SIFT keypoints per image (strongest kept)."""
+    contrast_threshold: float = 0.02
+    """SIFT contrast threshold (OpenCV default 0.04; lower finds more features on weak texture)."""
+    ratio: float = 0.85
+    """Lowe ratio test: keep a match when d1 / d2 is below this."""
+    mutual: bool = True
+    """Keep only mutual nearest neighbours."""
+    match_block: int = 512
+    """Rows of the descriptor similarity matrix processed at once (cache-sized blocks)."""
+    screen_features: int = 512
+    """Pair screening: first match only this many strongest features per image and skip the
+    pair when fewer than ``screen_min_matches`` survive (0 disables screening)."""
+    screen_min_matches: int = 10
+    """Fewest screening matches for a pair to be matched in full."""
+    ransac_threshold_px: float = 1.5
+    """Epipolar inlier threshold in pixels (of the working resolution)."""
+    ransac_confidence: float = 0.999
+    """RANSAC confidence."""
+    ransac_max_iters: int = 2000
+    """RANSAC iteration cap."""
+    min_inliers: int = 30
+    """Fewest verified inliers to keep a pair."""
+    min_inlier_ratio: float = 0.35
+    """Fewest inliers as a fraction of the putative matches to keep a pair (rejects pairs whose
+    epipolar geometry is fitted to a minority, e.g. symmetric structures)."""
+    min_parallax_deg: float = 1.0
+    """Pairs whose median rotation-compensated ray angle is below this are flagged low-parallax
+    (rotation from the homography, zero translation)."""
+    keyframe_threshold: float = 0.2
+    """A frame becomes a keyframe when less than this fraction of it is covered by matches into
+    the existing keyframes (the paper's 20 %)."""
+    coverage_grid: int = 8
+    """Grid cells per side used to measure keyframe coverage."""
+    pairing: Literal["auto", "keyframes", "all"] = "auto"
+    """"all": match every pair of the window (every frame is a keyframe); "keyframes": keyframe ->
+    frame pairs; "auto": "all" when the window holds every image of an unordered set (an
+    exhaustive plan), else "keyframes"."""
+    focal_min_factor: float = 0.3
+    """Smallest focal searched in self-calibration, times max(width, height)."""
+    focal_max_factor: float = 5.0
+    """Largest focal searched in self-calibration, times max(width, height)."""
+    default_focal_factor: float = 1.2
+    """Focal prior (times max(width, height), COLMAP's 1.2): used when a camera has no verified pair
+    to calibrate from, and as the weak prior of self-calibration (``calibration`` module)."""
+    device: str = "cpu"
+    """Torch device for descriptor matching."""
+
+
+@dataclass(frozen=True)
+class Features:
+    """SIFT features of one image.
+
+    uv: (K, 2) float64 pixels (+0.5 convention); desc: (K, 128) float32 RootSIFT (unit L2)
+    torch tensor on the matching device.
+    """
+
+    uv: np.ndarray
+    desc: torch.Tensor
+
+
+@dataclass(frozen=True)
+class PairGeometry:
+    """Verified two-view result for images (i, j), i < j, before the pose is decided.
+
+    idx_i, idx_j: (M,) int64 inlier keypoint ids; confidence: (M,) float64;
+    F: (3, 3) with uv_j^T F uv_i = 0; H: (3, 3) homography fitted to the inliers (or None);
+    num_putative: matches before verification.
+    """
+
+    i: int
+    j: int
+    idx_i: np.ndarray
+    idx_j: np.ndarray
+    confidence: np.ndarray
+    F: np.ndarray
+    H: np.ndarray | None
+    num_putative: int
+
+
+def _rootsift(desc: np.ndarray) -> np.ndarray:
+    d = desc.astype(np.float32)
+    d /= np.maximum(d.sum(1, keepdims=True), 1e-12)
+    d = np.sqrt(d)
+    return d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
+
+
+def _homogeneous(uv: np.ndarray) -> np.ndarray:
+    return np.concatenate([uv, np.ones((uv.shape[0], 1))], 1)
+
+
+class ClassicalFrontend:
+    """SIFT + RANSAC frontend (see module docstring). Keeps per-image and per-pair caches."""
+
+    name = "classical"
+
+    def __init__(self, config: ClassicalFrontendConfig | None = None) -> None:
+        self.config = config or ClassicalFrontendConfig()
+        self._features: dict[int, Features] = {}
+        self._pairs: dict[tuple[int, int], PairGeometry | None] = {}
+        self._sift = cv2.SIFT_create(
+            nfeatures=self.config.max_features, contrastThreshold=self.config.contrast_threshold
+        )
+
+    # ---- features -------------------------------------------------------------------------
+    def features(self, images: ImageSet, i: int) -> Features:
+        """SIFT features of image ``i`` (computed once, then cached)."""
+        if i not in self._features:
+            grey = cv2.cvtColor(images.images[i], cv2.COLOR_RGB2GRAY)
+            kps, desc = self._sift.detectAndCompute(grey, None)
+            if desc is None or len(kps) == 0:
+                uv, d = np.zeros((0, 2)), np.zeros((0, 128), np.float32)
+            else:
+                order = np.argsort([-k.response for k in kps], kind="stable")  # strongest first
+                uv = np.array([kps[k].pt for k in order], dtype=np.float64) + 0.5  # OpenCV -> +0.5
+                d = _rootsift(desc[order])
+            self._features[i] = Features(uv, torch.from_numpy(d).to(self.config.device))
+        return self._features[i]
+
+    # ---- matching -------------------------------------------------------------------------
+    def _putative(
+        self, fi: Features, fj: Features, limit: int | None = None
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Mutual-NN + ratio matches: (M,) ids in i, (M,) ids in j, (M,) confidence.
+
+        limit: use only the ``limit`` strongest features of each image (pair screening).
+        The similarity matrix is processed in row blocks so each block stays in cache.
+        """
+        empty = (np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0))
+        a, b = fi.desc[:limit], fj.desc[:limit]
+        ni, nj = a.shape[0], b.shape[0]
+        if ni < 2 or nj < 2:
+            return empty
+        top = torch.empty(ni, 2, dtype=a.dtype, device=a.device)
+        nn = torch.empty(ni, dtype=torch.long, device=a.device)
+        col_best = torch.full((nj,), -2.0, dtype=a.dtype, device=a.device)
+        col_arg = torch.zeros(nj, dtype=torch.long, device=a.device)
+        block = self.config.match_block
+        for r in range(0, ni, block):
+            sim = a[r : r + block] @ b.T  # (B, nj) cosine similarity of unit descriptors
+            v, idx = sim.topk(2, dim=1)
+            top[r : r + block], nn[r : r + block] = v, idx[:, 0]
+            if self.config.mutual:
+                m, am = sim.max(dim=0)
+                better = m > col_best
+                col_best = torch.where(better, m, col_best)
+                col_arg = torch.where(better, am + r, col_arg)
+        d = torch.sqrt(torch.clamp(2.0 - 2.0 * top, min=0.0))  # L2 distances of the two best
+        ratio = d[:, 0] / torch.clamp(d[:, 1], min=1e-12)
+        keep = ratio < self.config.ratio
+        if self.config.mutual:
+            keep &= col_arg[nn] == torch.arange(ni, device=a.device)
+        ids_i = torch.nonzero(keep).squeeze(1)
+        conf = 1.0 - ratio[ids_i] ** 2
+        return ids_i.cpu().numpy(), nn[ids_i].cpu().numpy(), conf.double().cpu().numpy()
+
+    def _verify(self, images: ImageSet, i: int, j: int) -> PairGeometry | None:
+        cfg = self.config
+        fi, fj = self.features(images, i), self.features(images, j)
+        screen = cfg.screen_features > 0 and min(fi.desc.shape[0], fj.desc.shape[0]) > cfg.screen_features
+        if screen and self._putative(fi, fj, cfg.screen_features)[0].shape[0] < cfg.screen_min_matches:
+            return None
+        ids_i, ids_j, conf = self._putative(fi, fj)
+        m = ids_i.shape[0]
+        if m < cfg.min_inliers:
+            return None
+        uv_i, uv_j = fi.uv[ids_i], fj.uv[ids_j]
+        # Fundamental matrix first: cheap even when most putative matches are wrong.
+        F, mask = cv2.findFundamentalMat(
+            uv_i, uv_j, cv2.USAC_MAGSAC, cfg.ransac_threshold_px, cfg.ransac_confidence, cfg.ransac_max_iters
+        )
+        if F is None or F.shape != (3, 3):
+            return None
+        inl = mask.ravel().astype(bool)
+        n = int(inl.sum())
+        if n < cfg.min_inliers or n < cfg.min_inlier_ratio * m:
+            return None
+        known = images.known_cameras
+        if known is not None:
+            # Known intrinsics: essential matrix on the F inliers' normalised rays (few outliers left).
+            ci, cj = int(images.camera_of_image[i]), int(images.camera_of_image[j])
+            Ki, Kj = known.K(ci), known.K(cj)
+            sel = np.flatnonzero(inl)
+            xi = cv2.undistortPoints(uv_i[sel].reshape(-1, 1, 2), Ki, known.params[ci, 4:8]).reshape(-1, 2)
+            xj = cv2.undistortPoints(uv_j[sel].reshape(-1, 1, 2), Kj, known.params[cj, 4:8]).reshape(-1, 2)
+            thr = cfg.ransac_threshold_px / (0.5 * (Ki[0, 0] + Kj[0, 0]))
+            E, emask = cv2.findEssentialMat(
+                xi,
+                xj,
+                np.eye(3),
+                method=cv2.USAC_MAGSAC,
+                prob=cfg.ransac_confidence,
+                threshold=thr,
+                maxIters=cfg.ransac_max_iters,
+            )
+            if E is None or E.shape != (3, 3):
+                return None
+            inl = np.zeros(m, dtype=bool)
+            inl[sel[emask.ravel().astype(bool)]] = True
+            n = int(inl.sum())
+            if n < cfg.min_inliers or n < cfg.min_inlier_ratio * m:
+                return None
+            F = np.linalg.inv(Kj).T @ E @ np.linalg.inv(Ki)
+        H, _ = cv2.findHomography(uv_i[inl], uv_j[inl], cv2.RANSAC, 2.0 * cfg.ransac_threshold_px)
+        return PairGeometry(i, j, ids_i[inl], ids_j[inl], conf[inl], F / np.linalg.norm(F), H, m)
+
+    def pair(self, images: ImageSet, i: int, j: int) -> PairGeometry | None:
+        """Verified geometry of the unordered pair (i, j), stored with i < j; None if rejected."""
+        key = (min(i, j), max(i, j))
+        if key not in self._pairs:
+            self._pairs[key] = self._verify(images, *key)
+        return self._pairs[key]
+
+    # ---- intrinsics -----------------------------------------------------------------------
+    def intrinsics(self, images: ImageSet) -> dict[int, np.ndarray]:
+        """camera index -> (3, 3) K: the known cameras, or self-calibrated from verified pairs so far."""
+        cfg = self.config
+        if images.known_cameras is not None:
+            return {c: images.known_cameras.K(c) for c in range(images.known_cameras.num_cameras)}
+        cams = images.camera_of_image
+        out: dict[int, np.ndarray] = {}
+        for c in np.unique(cams):
+            first = int(np.flatnonzero(cams == c)[0])
+            w, h = images.size(first)
+            Fs, ws = [], []
+            for (a, b), g in self._pairs.items():
+                if g is not None and cams[a] == c and cams[b] == c:
+                    Fs.append(g.F)
+                    ws.append(float(g.idx_i.shape[0]))
+            if Fs:
+                f = estimate_shared_focal(
+                    Fs,
+                    ws,
+                    w,
+                    h,
+                    cfg.focal_min_factor,
+                    cfg.focal_max_factor,
+                    prior_factor=cfg.default_focal_factor,
+                )
+            else:
+                f = cfg.default_focal_factor * max(w, h)
+            out[int(c)] = np.array([[f, 0.0, w / 2.0], [0.0, f, h / 2.0], [0.0, 0.0, 1.0]])
+        return out
+
+    # ---- relative pose --------------------------------------------------------------------
+    def _pose(self, images: ImageSet, g: PairGeometry, Ks: dict[int, np.ndarray]) -> PairMatches | None:
+        cfg = self.config
+        Ki = Ks[int(images.camera_of_image[g.i])]
+        Kj = Ks[int(images.camera_of_image[g.j])]
+        uv_i, uv_j = self._features[g.i].uv[g.idx_i], self._features[g.j].uv[g.idx_j]
+        if images.known_cameras is not None:
+            ci, cj = int(images.camera_of_image[g.i]), int(images.camera_of_image[g.j])
+            dist_i, dist_j = images.known_cameras.params[ci, 4:8], images.known_cameras.params[cj, 4:8]
+        else:
+            dist_i = dist_j = np.zeros(4)
+        xi = cv2.undistortPoints(uv_i.reshape(-1, 1, 2), Ki, dist_i).reshape(-1, 2)
+        xj = cv2.undistortPoints(uv_j.reshape(-1, 1, 2), Kj, dist_j).reshape(-1, 2)
+        E = Kj.T @ g.F @ Ki
+        U, _, Vt = np.linalg.svd(E)
+        E = U @ np.diag([1.0, 1.0, 0.0]) @ Vt  # nearest essential matrix
+        _, R, t, mask, _ = cv2.recoverPose(E, xi, xj, np.eye(3), distanceThresh=1e4)
+        R, t = np.asarray(R, np.float64), np.asarray(t, np.float64).ravel()
+        ri, rj = _homogeneous(xi), _homogeneous(xj)
+        ri /= np.linalg.norm(ri, axis=1, keepdims=True)
+        rj /= np.linalg.norm(rj, axis=1, keepdims=True)
+        parallax = np.degrees(np.arccos(np.clip(np.sum((ri @ R.T) * rj, 1), -1.0, 1.0)))
+        if np.median(parallax) < cfg.min_parallax_deg and g.H is not None:
+            R = project_to_so3(np.linalg.inv(Kj) @ g.H @ Ki)
+            if np.linalg.det(np.linalg.inv(Kj) @ g.H @ Ki) < 0:
+                R = project_to_so3(-np.linalg.inv(Kj) @ g.H @ Ki)
+            t = np.zeros(3)  # direction unknown: low parallax / pure rotation
+            keep = np.ones(g.idx_i.shape[0], dtype=bool)
+        else:
+            keep = mask.ravel() > 0
+            t = t / max(np.linalg.norm(t), 1e-12)
+        if int(keep.sum()) < cfg.min_inliers:
+            return None
+        return PairMatches(
+            i=g.i,
+            j=g.j,
+            kp_i=g.idx_i[keep].astype(np.int64),
+            kp_j=g.idx_j[keep].astype(np.int64),
+            uv_i=uv_i[keep],
+            uv_j=uv_j[keep],
+            confidence=g.confidence[keep],
+            R_ji=R,
+            t_ji=t,
+            num_inliers=int(keep.sum()),
+            F=g.F,
+        )
+
+    @staticmethod
+    def _swap(m: PairMatches) -> PairMatches:
+        """The same matches seen from j: cam_i_from_cam_j, F transposed."""
+        R_ij = m.R_ji.T
+        return PairMatches(
+            i=m.j,
+            j=m.i,
+            kp_i=m.kp_j,
+            kp_j=m.kp_i,
+            uv_i=m.uv_j,
+            uv_j=m.uv_i,
+            confidence=m.confidence,
+            R_ji=R_ij,
+            t_ji=-R_ij @ m.t_ji,
+            num_inliers=m.num_inliers,
+            metric=m.metric,
+            F=None if m.F is None else m.F.T,
+        )
+
+    # ---- keyframes ------------------------------------------------------------------------
+    def coverage(self, images: ImageSet, frame: int, keyframes: tuple[int, ...]) -> float:
+        """Fraction of ``frame``'s feature-holding grid cells that hold a verified match into
+        ``keyframes``."""
+        g = self.config.coverage_grid
+        w, h = images.size(frame)
+        uv = self.features(images, frame).uv
+        if uv.shape[0] == 0:
+            return 0.0
+
+        def cells(pts: np.ndarray) -> np.ndarray:
+            cx = np.clip((pts[:, 0] / w * g).astype(int), 0, g - 1)
+            cy = np.clip((pts[:, 1] / h * g).astype(int), 0, g - 1)
+            return np.unique(cy * g + cx)
+
+        total = cells(uv)
+        matched: list[np.ndarray] = []
+        for k in keyframes:
+            p = self.pair(images, frame, k)
+            if p is not None:
+                matched.append(p.idx_i if p.i == frame else p.idx_j)
+        if not matched:
+            return 0.0
+        hit = cells(uv[np.unique(np.concatenate(matched))])
+        return float(hit.shape[0]) / float(total.shape[0])
+
+    # ---- the protocol ---------------------------------------------------------------------
+    def predict(
+        self, images: ImageSet, window: Window, previous_keyframes: tuple[int, ...] = ()
+    ) -> WindowPrediction:
+        """Keyframes, verified matches (keyframe -> frame) and K priors for ``window``."""
+        frames = tuple(window.frames)
+        pairing = self.config.pairing
+        if pairing == "auto":
+            pairing = "all" if (not images.ordered and len(frames) == len(images)) else "keyframes"
+        if pairing == "all":
+            keyframes = tuple(sorted(frames))
+            pairs = [(a, b) for n, a in enumerate(keyframes) for b in keyframes[n + 1 :]]
+        else:
+            # Frames shared with the next window: the last (size - stride) frames; we cannot see
+            # the plan here, so keep one keyframe in the second half of the window.
+            overlap = frames[len(frames) // 2 :] if len(frames) > 2 else ()
+            keyframes = select_keyframes(
+                frames,
+                lambda f, keys: self.coverage(images, f, keys),
+                self.config.keyframe_threshold,
+                previous_keyframes,
+                overlap,
+            )
+            pairs = []
+            seen: set[tuple[int, int]] = set()
+            for k in keyframes:
+                for f in frames:
+                    key = (min(k, f), max(k, f))
+                    if f != k and key not in seen:
+                        seen.add(key)
+                        pairs.append((k, f))
+        geoms = [(a, b, self.pair(images, a, b)) for a, b in pairs]
+        Ks = self.intrinsics(images)
+        matches: list[PairMatches] = []
+        for a, b, g in geoms:
+            if g is None:
+                continue
+            m = self._pose(images, g, Ks)
+            if m is None:
+                continue
+            matches.append(m if m.i == a else self._swap(m))
+        priors = {f: FramePrior(frame=f, K=Ks[int(images.camera_of_image[f])].copy()) for f in frames}
+        logger.debug(
+            "window %d: %d frames, %d keyframes, %d/%d pairs verified",
+            window.index,
+            len(frames),
+            len(keyframes),
+            len(matches),
+            len(pairs),
+        )
+        return WindowPrediction(window=window, keyframes=keyframes, matches=matches, priors=priors)

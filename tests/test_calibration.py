@@ -1,0 +1,99 @@
+"""Self-calibration of a shared focal from fundamental matrices of known geometry."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from glob3r_ns.calibration import calibration_matrix, estimate_shared_focal, focal_cost
+from glob3r_ns.geometry import skew, so3_exp
+
+W, H = 800, 600
+
+
+def _random_pairs(rng, n_pairs, f):
+    """(F, points_i, points_j) for random two-view geometries with a shared K (principal point at centre)."""
+    K = calibration_matrix(f, W, H)
+    out = []
+    while len(out) < n_pairs:
+        R = so3_exp(rng.normal(0, 0.25, 3))
+        t = rng.normal(0, 1, 3)
+        t /= np.linalg.norm(t)
+        X = np.c_[rng.uniform(-2, 2, (200, 2)), rng.uniform(4, 8, 200)]  # points in front of camera i
+        Xj = X @ R.T + t
+        if np.any(Xj[:, 2] < 0.5):
+            continue
+        ui = (X @ K.T)[:, :2] / X[:, 2:]
+        uj = (Xj @ K.T)[:, :2] / Xj[:, 2:]
+        Kinv = np.linalg.inv(K)
+        F = Kinv.T @ skew(t) @ R @ Kinv
+        out.append((F, ui, uj))
+    return out
+
+
+@pytest.mark.parametrize("f", [400.0, 700.0, 1500.0])
+def test_noise_free_focal_recovered(f):
+    rng = np.random.default_rng(0)
+    pairs = _random_pairs(rng, 10, f)
+    est = estimate_shared_focal([p[0] for p in pairs], None, W, H)
+    assert abs(est - f) / f < 1e-3
+    assert focal_cost(f, np.array([p[0] for p in pairs]), np.ones(10), W, H) < 1e-8
+
+
+def test_noisy_focal_recovered_with_outlier_pairs():
+    rng = np.random.default_rng(1)
+    f = 900.0
+    F_list, weights = [], []
+    for _, ui, uj in _random_pairs(rng, 15, f):
+        F, _ = cv2.findFundamentalMat(
+            ui + rng.normal(0, 0.5, ui.shape), uj + rng.normal(0, 0.5, uj.shape), cv2.FM_8POINT
+        )
+        F_list.append(F)
+        weights.append(200.0)
+    for _ in range(2):  # two wrong pairs (random rank-2 matrices) with low weight
+        M = rng.normal(size=(3, 3))
+        U, S, Vt = np.linalg.svd(M)
+        F_list.append(U @ np.diag([S[0], S[1], 0]) @ Vt)
+        weights.append(40.0)
+    est = estimate_shared_focal(F_list, weights, W, H)
+    assert abs(est - f) / f < 0.05
+
+
+def test_errors():
+    with pytest.raises(ValueError):
+        estimate_shared_focal([], None, W, H)
+    with pytest.raises(ValueError):
+        estimate_shared_focal([np.eye(3)], [1.0, 2.0], W, H)
+
+
+def _look_at_origin(c):
+    z = -c / np.linalg.norm(c)
+    x = np.cross([0.0, 0.0, 1.0], z)
+    x /= np.linalg.norm(x)
+    R = np.stack([x, np.cross(z, x), z])
+    return R, -R @ c
+
+
+def test_orbit_is_degenerate_and_prior_decides():
+    """Cameras whose optical axes meet in one point give E(f) with equal singular values for any f."""
+    rng = np.random.default_rng(2)
+    f = 1000.0
+    Kinv = np.linalg.inv(calibration_matrix(f, W, H))
+    cams = []
+    for _ in range(8):
+        a, e = rng.uniform(0, 2 * np.pi), rng.uniform(0.2, 1.0)
+        cams.append(
+            _look_at_origin(4.0 * np.array([np.cos(a) * np.cos(e), np.sin(a) * np.cos(e), np.sin(e)]))
+        )
+    F_list = []
+    for i in range(8):
+        for j in range(i + 1, 8):
+            R = cams[j][0] @ cams[i][0].T
+            t = cams[j][1] - R @ cams[i][1]
+            F_list.append(Kinv.T @ skew(t) @ R @ Kinv)
+    F = np.array(F_list)
+    for trial in (300.0, 1000.0, 3000.0):  # flat data term
+        assert focal_cost(trial, F, np.ones(len(F)), W, H) < 1e-9
+    est = estimate_shared_focal(F_list, None, W, H, prior_factor=1.2)
+    assert abs(est - 1.2 * max(W, H)) < 1.0
