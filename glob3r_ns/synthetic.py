@@ -57,9 +57,10 @@ class SyntheticConfig:
     k1: float = 0.0
     """Radial distortion applied in rendering (OpenCV k1); it must stay invertible over the image (at
     the default focal: -0.25 <= k1 <= 0.3), else render_scene raises ValueError."""
-    trajectory: Literal["orbit", "walk", "random"] = "orbit"
+    trajectory: Literal["orbit", "walk", "random", "rotation"] = "orbit"
     """'orbit': ordered arc around the objects; 'walk': ordered forward walk towards the wall;
-    'random': unordered views scattered in front of the scene, looking at it."""
+    'random': unordered views scattered in front of the scene, looking at it; 'rotation': an
+    ordered pan from one fixed centre (pure rotation, a degenerate case for SfM)."""
     arc_deg: float = 100.0
     """Angle spanned by the 'orbit' arc, centred on the front of the scene."""
     seed: int = 0
@@ -464,8 +465,16 @@ def _trajectory(config: SyntheticConfig, rng: np.random.Generator) -> tuple[np.n
             c = _TARGET + r * np.array([np.cos(el) * np.sin(az), -np.cos(el) * np.cos(az), np.sin(el)])
             R, t = look_at(c, _TARGET + rng.uniform(-0.3, 0.3, 3), roll=np.radians(rng.uniform(-5, 5)))
             Rs.append(R), ts.append(t)
+    elif config.trajectory == "rotation":
+        centre = np.array([0.0, -7.0, 1.6])
+        for a in np.radians(np.linspace(-20.0, 20.0, n)):
+            target = centre + np.array([np.sin(a), np.cos(a), -0.12])
+            R, t = look_at(centre, target)
+            Rs.append(R), ts.append(t)
     else:
-        raise ValueError(f"trajectory must be 'orbit', 'walk' or 'random', got {config.trajectory!r}")
+        raise ValueError(
+            f"trajectory must be 'orbit', 'walk', 'random' or 'rotation', got {config.trajectory!r}"
+        )
     return np.stack(Rs), np.stack(ts)
 
 
@@ -492,8 +501,10 @@ def _camera_rays(params: np.ndarray, width: int, height: int, ss: int) -> np.nda
 
 def render_scene(config: SyntheticConfig = SyntheticConfig()) -> SyntheticScene:
     """Build the scene from ``config.seed`` and render every view (about 0.1 s per 320x240 view)."""
-    if config.trajectory not in ("orbit", "walk", "random"):
-        raise ValueError(f"trajectory must be 'orbit', 'walk' or 'random', got {config.trajectory!r}")
+    if config.trajectory not in ("orbit", "walk", "random", "rotation"):
+        raise ValueError(
+            f"trajectory must be 'orbit', 'walk', 'random' or 'rotation', got {config.trajectory!r}"
+        )
     if config.num_images < 1 or config.width < 8 or config.height < 8 or config.supersample < 1:
         raise ValueError(
             f"SyntheticConfig needs num_images >= 1, width and height >= 8 and supersample >= 1; got {config}"

@@ -1,2 +1,152 @@
-def entrypoint():
-    print("stub")
+"""`glob3r-ns reconstruct`: images in, nerfstudio dataset (poses, points, COLMAP model) out.
+
+glob3r-ns reconstruct --images DIR --output OUT [options]
+glob3r-ns reconstruct --output OUT        # the embedded synthetic scene, scored against truth
+"""
+
+from __future__ import annotations
+
+import logging
+import sys
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import tyro
+from rich.console import Console
+from rich.progress import BarColumn, Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
+from rich.table import Table
+
+from glob3r_ns.image_io import ImageLoadError
+from glob3r_ns.pipeline import PipelineConfig, PipelineResult, ReconstructionError, reconstruct
+from glob3r_ns.synthetic import SyntheticConfig
+
+__all__ = ["Reconstruct", "entrypoint", "make_progress", "print_summary"]
+
+console = Console()
+
+
+@dataclass
+class Reconstruct:
+    """Estimate camera poses, intrinsics and sparse points of a folder of images."""
+
+    output: Path = Path("outputs/glob3r")
+    """Folder to write transforms.json, sparse_pc.ply and sparse/0 into (created if needed)."""
+    images: Path | None = None
+    """Folder of input images. Without it, a synthetic scene with known cameras is rendered,
+    reconstructed and scored (the embedded default)."""
+    pipeline: PipelineConfig = field(default_factory=PipelineConfig)
+    """Pipeline settings."""
+    synthetic: SyntheticConfig = field(default_factory=SyntheticConfig)
+    """The embedded synthetic scene (used only without --images)."""
+    verbose: bool = False
+    """Log every stage's details."""
+
+    def main(self) -> int:
+        logging.basicConfig(level=logging.DEBUG if self.verbose else logging.WARNING, format="%(message)s")
+        if self.images is None:
+            return self._demo()
+        return 0 if run_and_report(self.images, self.output, self.pipeline) is not None else 1
+
+    def _demo(self) -> int:
+        from glob3r_ns.evaluation.ground_truth import load_ground_truth
+        from glob3r_ns.evaluation.metrics import pose_metrics
+        from glob3r_ns.synthetic import render_scene, write_scene
+
+        console.print(
+            "[bold]No --images given: rendering the embedded synthetic scene[/bold] "
+            f"({self.synthetic.num_images} images, {self.synthetic.width}x{self.synthetic.height}, "
+            f"trajectory {self.synthetic.trajectory})"
+        )
+        with tempfile.TemporaryDirectory(prefix="glob3r_synthetic_") as tmp:
+            scene_dir = write_scene(render_scene(self.synthetic), Path(tmp))
+            image_dir = scene_dir / "images" if (scene_dir / "images").is_dir() else scene_dir
+            result = run_and_report(image_dir, self.output, self.pipeline)
+            if result is None:
+                return 1
+            gt = load_ground_truth(scene_dir / "transforms.json")
+        rec = result.reconstruction
+        m = pose_metrics(
+            rec.names,
+            rec.poses,
+            gt,
+            focal_pred=rec.cameras.params[rec.camera_of_image, 0] / result.images.scales,
+        )
+        table = Table(title="Pose error against the known cameras")
+        for col in ("registered", "RRA@1", "RTA@1", "AUC@5", "AUC@30", "ATE / extent", "focal error"):
+            table.add_column(col, justify="right")
+        table.add_row(
+            f"{m.num_registered}/{m.num_images}",
+            f"{m.rra1:.3f}",
+            f"{m.rta1:.3f}",
+            f"{m.auc5:.3f}",
+            f"{m.auc30:.3f}",
+            f"{m.ate_rmse_relative:.2e}",
+            f"{100 * m.focal_error:.2f} %",
+        )
+        console.print(table)
+        return 0
+
+
+def make_progress() -> Progress:
+    """The rich progress display used by our commands (nerfstudio's look)."""
+    return Progress(
+        SpinnerColumn(),
+        TextColumn("[bold blue]{task.description}"),
+        BarColumn(),
+        TextColumn("{task.completed}/{task.total}"),
+        TimeElapsedColumn(),
+        console=console,
+        transient=False,
+    )
+
+
+def run_and_report(images: Path, output: Path | None, config: PipelineConfig) -> PipelineResult | None:
+    """Run the pipeline with progress bars and print the summary; None (message printed) on a
+    user-facing error."""
+    t0 = time.perf_counter()
+    try:
+        with make_progress() as progress:
+            result = reconstruct(images, output, config, progress)
+    except (ImageLoadError, ReconstructionError) as err:
+        console.print(f"[bold red]error:[/bold red] {err}")
+        return None
+    print_summary(result, time.perf_counter() - t0)
+    return result
+
+
+def print_summary(result: PipelineResult, total_s: float) -> None:
+    """Images registered, reprojection error, time per stage, where the outputs are."""
+    rec = result.reconstruction
+    console.print(
+        f"[bold green]Registered {rec.num_registered} of {len(rec.names)} images[/bold green]; "
+        f"{rec.points.shape[0]} points, {rec.tracks.num_observations} observations, "
+        f"mean reprojection error {result.mean_reprojection_error:.3f} px (working resolution); "
+        f"windows: {result.plan.mode} ({len(result.plan.windows)})"
+    )
+    if result.dropped_images:
+        console.print(f"[yellow]Not registered:[/yellow] {', '.join(result.dropped_images)}")
+    table = Table(title="Time per stage")
+    table.add_column("stage")
+    table.add_column("seconds", justify="right")
+    for name, sec in result.timings.items():
+        table.add_row(name, f"{sec:.2f}")
+    table.add_row("[bold]total[/bold]", f"[bold]{total_s:.2f}[/bold]")
+    console.print(table)
+    console.print(f"peak memory {result.peak_memory_mb:.0f} MB")
+    if result.export is not None:
+        out = result.export.output_dir
+        console.print(f"Outputs in [bold]{out}[/bold]: transforms.json, sparse_pc.ply, sparse/0")
+        console.print(f"Next: [bold]ns-train nerfacto --data {out}[/bold]")
+
+
+def entrypoint() -> None:
+    """Console script `glob3r-ns`."""
+    tyro.extras.set_accent_color("bright_yellow")
+    cmd = tyro.extras.subcommand_cli_from_dict({"reconstruct": Reconstruct}, prog="glob3r-ns")
+    sys.exit(cmd.main())
+
+
+if __name__ == "__main__":
+    entrypoint()

@@ -1,0 +1,24 @@
+# Two commands for a newcomer (see README.md):
+#   make demo   set up .venv (Python 3.11) and reconstruct the embedded synthetic scene
+#   make test   run the test suite
+PYTHON ?= python3.11
+VENV := .venv
+
+.PHONY: setup demo test lint
+
+$(VENV)/.installed: pyproject.toml
+	@command -v uv >/dev/null 2>&1 || $(PYTHON) -m pip install --quiet uv
+	uv venv --allow-existing -p $(PYTHON) $(VENV)
+	uv pip install -p $(VENV)/bin/python -e ".[dev]"
+	@touch $@
+
+setup: $(VENV)/.installed
+
+demo: setup
+	$(VENV)/bin/glob3r-ns reconstruct --output outputs/demo
+
+test: setup
+	$(VENV)/bin/python -m pytest
+
+lint: setup
+	$(VENV)/bin/ruff check .

@@ -1,0 +1,291 @@
+"""The only place that orders the stages (see DESIGN.md's data flow).
+
+images -> ImageSet -> windows -> frontend (per window) -> tracks -> view graph
+       -> rotation averaging -> global positioning -> bundle adjustment (rounds)
+       -> dense depth -> Reconstruction -> export
+
+Each stage is a function of typed values; this module wires them together, times them and
+reports progress through an optional rich ``Progress`` that a caller passes in (the library
+itself never prints).
+"""
+
+from __future__ import annotations
+
+import logging
+import resource
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+
+from glob3r_ns.depth import DepthAlignConfig, align_dense_depth
+from glob3r_ns.frontends import FrontendConfig, make_frontend
+from glob3r_ns.frontends.classical import ClassicalFrontendConfig
+from glob3r_ns.image_io import load_image_set
+from glob3r_ns.positioning import PositioningConfig, global_positioning
+from glob3r_ns.refinement import RefineConfig, refine
+from glob3r_ns.rotation_averaging import RotationAveragingConfig, average_rotations
+from glob3r_ns.tracks import build_tracks
+from glob3r_ns.types import (
+    CameraModel,
+    Cameras,
+    FramePrior,
+    ImageSet,
+    Reconstruction,
+    Tracks,
+    WindowPlan,
+    WindowPrediction,
+)
+from glob3r_ns.view_graph import build_view_graph, initial_rotations
+from glob3r_ns.windows import global_descriptors, plan_windows
+
+__all__ = ["PipelineConfig", "PipelineResult", "ReconstructionError", "reconstruct", "run_pipeline"]
+
+logger = logging.getLogger(__name__)
+
+
+class ReconstructionError(RuntimeError):
+    """The images could not be reconstructed (the message says why and what to try)."""
+
+
+@dataclass(frozen=True)
+class PipelineConfig:
+    """Settings of the whole reconstruction."""
+
+    max_image_size: int | None = 1024
+    """Longer image side at working resolution in pixels (None: original size). Outputs are
+    always written at the resolution of the input files."""
+    ordered: Literal["auto", "yes", "no"] = "auto"
+    """Whether the images are a sequence (video, numbered frames); 'auto' guesses from names."""
+    window_mode: Literal["auto", "sequential", "exhaustive"] = "auto"
+    """'sequential': sliding windows over the sequence; 'exhaustive': every pair is a candidate;
+    'auto': sequential for sequences, exhaustive for unordered sets of moderate size."""
+    window_size: int = 20
+    """Frames per sliding window (paper: N=20)."""
+    window_stride: int | None = None
+    """Shift between windows (default: window_size // 2, the paper's half-window overlap)."""
+    camera_model: CameraModel = CameraModel.SIMPLE_RADIAL
+    """Camera model refined by bundle adjustment (COLMAP names)."""
+    shared_intrinsics: bool = True
+    """One camera for all images of the same size (True) or one camera per image (False)."""
+    intrinsics: tuple[float, ...] | None = None
+    """Known intrinsics of the original images: f cx cy, fx fy cx cy, or fx fy cx cy k1 k2 p1 p2.
+    When given they are held fixed; when absent they are estimated."""
+    frontend: FrontendConfig = field(default_factory=ClassicalFrontendConfig)
+    """The frontend that turns each window into matches and relative poses."""
+    rotation_averaging: RotationAveragingConfig = field(default_factory=RotationAveragingConfig)
+    """Robust rotation averaging."""
+    positioning: PositioningConfig = field(default_factory=PositioningConfig)
+    """Global positioning (camera centres and points from rays)."""
+    refinement: RefineConfig = field(default_factory=RefineConfig)
+    """Bundle adjustment rounds with outlier filtering and re-triangulation."""
+    depth: DepthAlignConfig = field(default_factory=DepthAlignConfig)
+    """Alignment of the frontend's dense depth to the reconstruction (when it has depth)."""
+
+
+@dataclass(frozen=True)
+class PipelineResult:
+    """A reconstruction and how it was made.
+
+    timings: stage name -> seconds, in stage order. peak_memory_mb: peak resident memory of the
+    process so far (ru_maxrss; run in a fresh process for a per-run figure; CUDA memory excluded).
+    """
+
+    reconstruction: Reconstruction
+    images: ImageSet
+    plan: WindowPlan
+    timings: dict[str, float]
+    peak_memory_mb: float
+    dropped_images: list[str]
+    export: object | None = None
+
+    @property
+    def mean_reprojection_error(self) -> float:
+        e = self.reconstruction.reprojection_error
+        return float(np.mean(e)) if e.size else float("nan")
+
+
+class _Stages:
+    """Times stages and drives the optional rich progress display."""
+
+    def __init__(self, progress) -> None:
+        self.progress = progress
+        self.timings: dict[str, float] = {}
+
+    @contextmanager
+    def stage(self, name: str, total: int | None = None) -> Iterator[object]:
+        task = None
+        if self.progress is not None:
+            task = self.progress.add_task(name, total=total if total is not None else 1)
+        t0 = time.perf_counter()
+        try:
+            yield (
+                (lambda advance=1: self.progress.advance(task, advance))
+                if task is not None
+                else (lambda advance=1: None)
+            )
+        finally:
+            self.timings[name] = self.timings.get(name, 0.0) + time.perf_counter() - t0
+            if task is not None:
+                self.progress.update(task, completed=total if total is not None else 1)
+
+
+def _initial_cameras(images: ImageSet, predictions: list[WindowPrediction], model: CameraModel) -> Cameras:
+    """Start intrinsics: the known cameras, else the frontend's K priors (median over windows)."""
+    if images.known_cameras is not None:
+        return replace(images.known_cameras, model=model)
+    num_cams = int(images.camera_of_image.max()) + 1
+    params = np.zeros((num_cams, 8))
+    sizes = np.zeros((num_cams, 2), dtype=np.int64)
+    for c in range(num_cams):
+        members = np.flatnonzero(images.camera_of_image == c)
+        w, h = images.size(int(members[0]))
+        sizes[c] = (w, h)
+        Ks = [
+            p.K
+            for pred in predictions
+            for f, p in pred.priors.items()
+            if p.K is not None and images.camera_of_image[f] == c
+        ]
+        if Ks:
+            f = float(np.median([0.5 * (K[0, 0] + K[1, 1]) for K in Ks]))
+        else:
+            f = 1.2 * max(w, h)  # COLMAP's prior when nothing else is known
+        params[c, :4] = (f, f, w / 2.0, h / 2.0)
+    return Cameras(params, sizes, model)
+
+
+def _point_colors(images: ImageSet, tracks: Tracks) -> np.ndarray:
+    """(P, 3) uint8 mean colour of each point over its observations (nearest pixel)."""
+    acc = np.zeros((tracks.num_points, 3))
+    for i in np.unique(tracks.image_ids):
+        obs = np.flatnonzero(tracks.image_ids == i)
+        img = images.images[int(i)]
+        h, w = img.shape[:2]
+        x = np.clip(np.floor(tracks.uv[obs, 0]).astype(int), 0, w - 1)  # +0.5 centres: floor = pixel
+        y = np.clip(np.floor(tracks.uv[obs, 1]).astype(int), 0, h - 1)
+        np.add.at(acc, tracks.point_ids[obs], img[y, x].astype(np.float64))
+    counts = np.maximum(tracks.track_lengths(), 1)[:, None]
+    return np.clip(np.round(acc / counts), 0, 255).astype(np.uint8)
+
+
+def _with_shared_intrinsics(images: ImageSet, shared: bool) -> ImageSet:
+    if shared:
+        return images
+    n = len(images)
+    return replace(images, camera_of_image=np.arange(n))
+
+
+def run_pipeline(
+    images: ImageSet, config: PipelineConfig = PipelineConfig(), progress=None
+) -> PipelineResult:
+    """Reconstruct an already loaded ``ImageSet`` (no files are written).
+
+    progress: optional ``rich.progress.Progress``; one task per stage is added to it.
+    Raises ReconstructionError when too few images can be registered.
+    """
+    stages = _Stages(progress)
+    images = _with_shared_intrinsics(images, config.shared_intrinsics)
+    n = len(images)
+    with stages.stage("windows"):
+        descriptors = None if images.ordered else global_descriptors(images.images)
+        plan = plan_windows(
+            n,
+            images.ordered,
+            config.window_mode,
+            config.window_size,
+            config.window_stride,
+            descriptors=descriptors,
+        )
+    frontend = make_frontend(config.frontend)
+    predictions: list[WindowPrediction] = []
+    keyframes: tuple[int, ...] = ()
+    with stages.stage(f"frontend ({frontend.name})", total=len(plan.windows)) as advance:
+        for window in plan.windows:
+            pred = frontend.predict(images, window, keyframes)
+            predictions.append(pred)
+            keyframes = tuple(sorted(set(keyframes) | set(pred.keyframes)))
+            advance()
+    with stages.stage("tracks"):
+        tracks = build_tracks(predictions, n)
+        matches = [m for p in predictions for m in p.matches]
+    if not matches:
+        raise ReconstructionError(
+            f"no image pair of {images.root} could be matched and verified: the images may not "
+            "overlap, or be too textureless; try more overlapping images or a larger --max-image-size"
+        )
+    with stages.stage("view graph"):
+        graph = build_view_graph(matches, tracks, n)
+        init = initial_rotations(graph)
+    with stages.stage("rotation averaging"):
+        rot = average_rotations(graph, init, config.rotation_averaging)
+    cameras = _initial_cameras(images, predictions, config.camera_model)
+    with stages.stage("global positioning"):
+        pos = global_positioning(
+            rot.rotations, rot.registered, tracks, cameras, images.camera_of_image, config.positioning
+        )
+    if pos.poses.registered.sum() < 2:
+        raise ReconstructionError(
+            f"only {int(pos.poses.registered.sum())} image(s) of {images.root} could be registered; "
+            "the images need more overlap (or texture) for structure from motion"
+        )
+    with stages.stage("bundle adjustment"):
+        ref_config = config.refinement
+        if images.known_cameras is not None:  # given intrinsics are held fixed
+            ba = replace(
+                ref_config.ba, refine_focal=False, refine_principal_point=False, refine_distortion=False
+            )
+            ref_config = replace(ref_config, ba=ba)
+        inlier_tracks, kept = tracks.subset_with_index(pos.inlier_observations)
+        ref = refine(pos.poses, cameras, images.camera_of_image, pos.points[kept], inlier_tracks, ref_config)
+    priors: dict[int, FramePrior] = {}
+    for p in predictions:
+        priors.update({f: fp for f, fp in p.priors.items() if fp.depth is not None})
+    recon = Reconstruction(
+        names=list(images.names),
+        poses=ref.poses,
+        cameras=ref.cameras,
+        camera_of_image=images.camera_of_image,
+        points=ref.points,
+        colors=_point_colors(images, ref.tracks),
+        tracks=ref.tracks,
+        reprojection_error=ref.reprojection_error,
+    )
+    if priors:
+        with stages.stage("dense depth"):
+            recon = replace(recon, dense=align_dense_depth(recon, priors, config.depth))
+    peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # KiB on Linux
+    dropped = [images.names[i] for i in range(n) if not recon.poses.registered[i]]
+    return PipelineResult(recon, images, plan, stages.timings, peak_mb, dropped)
+
+
+def load_images(image_dir: Path, config: PipelineConfig) -> ImageSet:
+    """Load ``image_dir`` at the working resolution the config asks for."""
+    ordered = {"auto": None, "yes": True, "no": False}[config.ordered]
+    return load_image_set(Path(image_dir), config.max_image_size, ordered, config.intrinsics)
+
+
+def reconstruct(
+    image_dir: Path, output_dir: Path | None, config: PipelineConfig = PipelineConfig(), progress=None
+) -> PipelineResult:
+    """Load ``image_dir``, reconstruct, and (unless ``output_dir`` is None) export to ``output_dir``:
+    transforms.json, sparse_pc.ply, sparse/0 (COLMAP binary), images/ and depth maps if any."""
+    from glob3r_ns.export import export_reconstruction
+
+    t0 = time.perf_counter()
+    images = load_images(image_dir, config)
+    t_load = time.perf_counter() - t0
+    result = run_pipeline(images, config, progress)
+    timings = {"load images": t_load, **result.timings}
+    export = None
+    if output_dir is not None:
+        t0 = time.perf_counter()
+        export = export_reconstruction(
+            result.reconstruction, result.images, Path(output_dir), depth=result.reconstruction.dense
+        )
+        timings["export"] = time.perf_counter() - t0
+    return replace(result, timings=timings, export=export)
