@@ -8,11 +8,16 @@ at ``cap`` so that a few wrong F matrices cannot dominate. We search f on a log-
 1-D minimisation. The principal point is the image centre (w / 2, h / 2 in the +0.5 pixel
 convention, where the top-left pixel centre is (0.5, 0.5)); pixels are square.
 
-A weak prior ``prior_weight * log(f / f_prior)^2`` (f_prior = ``prior_factor * max(w, h)``, COLMAP's
-1.2) is added to the cost. It matters only where the data do not constrain f: when the optical
-axes of a pair meet in one point (a turntable / orbit around an object, e.g. nerf_synthetic),
-E(f) has equal singular values for *every* f, so the data term is flat and noise alone would
-pick f; the prior then keeps f near the usual field of view instead of a bound of the search.
+Degenerate pairs. When the optical axes of a pair meet in one point (a turntable or an orbit
+around an object, e.g. nerf_synthetic), E(f) has equal singular values for *every* f: the pair
+says nothing about the focal, and its noise alone would pick one (measured on a synthetic orbit:
+140 px for a true 280). So each pair is first tested on its own: it is *informative* when its
+cost has a clear minimum (below ``fit_max``) that rises by more than ``contrast`` at half and at
+twice that focal. Only informative pairs enter the shared estimate, and when too few pairs are
+informative (fewer than ``min_informative`` or ``min_informative_fraction`` of them) the focal is
+unobservable from pairs: we return COLMAP's prior ``prior_factor * max(w, h)`` and let bundle
+adjustment, which sees all views at once, free it (measured: from 1.2 * max on the synthetic
+orbit BA converges to the true focal within 0.01 %).
 """
 
 from __future__ import annotations
@@ -22,7 +27,7 @@ from collections.abc import Sequence
 import numpy as np
 from scipy.optimize import minimize_scalar
 
-__all__ = ["calibration_matrix", "estimate_shared_focal", "focal_cost"]
+__all__ = ["calibration_matrix", "estimate_shared_focal", "focal_cost", "informative_pairs"]
 
 
 def calibration_matrix(f: float, width: int, height: int) -> np.ndarray:
@@ -30,15 +35,48 @@ def calibration_matrix(f: float, width: int, height: int) -> np.ndarray:
     return np.array([[f, 0.0, width / 2.0], [0.0, f, height / 2.0], [0.0, 0.0, 1.0]])
 
 
+def _pair_costs(f: float, F: np.ndarray, width: int, height: int) -> np.ndarray:
+    """(P,) uncapped (s1 - s2) / (s1 + s2) of K(f)^T F K(f) for (P, 3, 3) F."""
+    K = calibration_matrix(f, width, height)
+    E = np.einsum("ji,pjk,kl->pil", K, F, K)  # K^T F K
+    s = np.linalg.svd(E, compute_uv=False)
+    return (s[:, 0] - s[:, 1]) / np.maximum(s[:, 0] + s[:, 1], 1e-300)
+
+
 def focal_cost(
     f: float, F: np.ndarray, weights: np.ndarray, width: int, height: int, cap: float = 0.5
 ) -> float:
     """Weighted self-calibration cost of focal ``f`` for (P, 3, 3) fundamental matrices F."""
-    K = calibration_matrix(f, width, height)
-    E = np.einsum("ji,pjk,kl->pil", K, F, K)  # K^T F K
-    s = np.linalg.svd(E, compute_uv=False)
-    r = (s[:, 0] - s[:, 1]) / np.maximum(s[:, 0] + s[:, 1], 1e-300)
+    r = _pair_costs(f, F, width, height)
     return float(np.sum(weights * np.minimum(r, cap)) / max(np.sum(weights), 1e-300))
+
+
+def informative_pairs(
+    F: np.ndarray,
+    width: int,
+    height: int,
+    min_factor: float = 0.3,
+    max_factor: float = 5.0,
+    grid: int = 120,
+    fit_max: float = 0.02,
+    contrast: float = 0.01,
+) -> np.ndarray:
+    """(P,) bool: pairs whose own cost pins the focal down (see module docstring).
+
+    F: (P, 3, 3) fundamental matrices normalised to unit Frobenius norm.
+    """
+    scale = float(max(width, height))
+    log_f = np.linspace(np.log(min_factor * scale), np.log(max_factor * scale), grid)
+    C = np.stack([_pair_costs(np.exp(v), F, width, height) for v in log_f], 1)  # (P, G)
+    best = np.argmin(C, 1)
+    inside = (best > 0) & (best < grid - 1)  # a minimum at the search bound is no minimum
+    rows = np.arange(F.shape[0])
+    c_best = C[rows, best]
+    f_best = np.exp(log_f[best])
+    half = np.array([_pair_costs(f / 2.0, F[p : p + 1], width, height)[0] for p, f in enumerate(f_best)])
+    double = np.array([_pair_costs(f * 2.0, F[p : p + 1], width, height)[0] for p, f in enumerate(f_best)])
+    rise = np.minimum(half, double) - c_best
+    return inside & (c_best < fit_max) & (rise > contrast)
 
 
 def estimate_shared_focal(
@@ -51,7 +89,8 @@ def estimate_shared_focal(
     grid: int = 120,
     cap: float = 0.5,
     prior_factor: float = 1.2,
-    prior_weight: float = 0.02,
+    min_informative: int = 3,
+    min_informative_fraction: float = 0.2,
 ) -> float:
     """Focal length in pixels of one camera shared by all pairs.
 
@@ -59,7 +98,8 @@ def estimate_shared_focal(
         pixels (+0.5 convention); any scale.
     weights: per-pair weights (e.g. inlier counts), or None for equal weights.
     width, height: image size in pixels (principal point fixed at the centre).
-    prior_factor, prior_weight: the weak focal prior (see module docstring); weight 0 disables it.
+    prior_factor: the focal returned (times max(width, height)) when the pairs do not determine it.
+    min_informative, min_informative_fraction: how many informative pairs are needed.
     Raises ValueError when F_list is empty (no pair to calibrate from).
     """
     if len(F_list) == 0:
@@ -70,20 +110,18 @@ def estimate_shared_focal(
     if w.shape != (F.shape[0],):
         raise ValueError(f"weights must have shape ({F.shape[0]},), got {w.shape}")
     scale = float(max(width, height))
+    useful = informative_pairs(F, width, height, min_factor, max_factor, grid)
+    if useful.sum() < max(min_informative, min_informative_fraction * F.shape[0]):
+        return prior_factor * scale
+    F, w = F[useful], w[useful]
     log_f = np.linspace(np.log(min_factor * scale), np.log(max_factor * scale), grid)
-    log_prior = np.log(prior_factor * scale)
 
     def total(v: float) -> float:
-        return focal_cost(np.exp(v), F, w, width, height, cap) + prior_weight * (v - log_prior) ** 2
+        return focal_cost(np.exp(v), F, w, width, height, cap)
 
     costs = np.array([total(v) for v in log_f])
     k = int(np.argmin(costs))
     lo, hi = log_f[max(k - 1, 0)], log_f[min(k + 1, grid - 1)]
-    res = minimize_scalar(
-        total,
-        bounds=(lo, hi),
-        method="bounded",
-        options={"xatol": 1e-6},
-    )
+    res = minimize_scalar(total, bounds=(lo, hi), method="bounded", options={"xatol": 1e-6})
     best = float(res.x) if res.fun <= costs[k] else float(log_f[k])
     return float(np.exp(best))

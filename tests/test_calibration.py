@@ -97,3 +97,26 @@ def test_orbit_is_degenerate_and_prior_decides():
         assert focal_cost(trial, F, np.ones(len(F)), W, H) < 1e-9
     est = estimate_shared_focal(F_list, None, W, H, prior_factor=1.2)
     assert abs(est - 1.2 * max(W, H)) < 1.0
+
+
+def test_noisy_orbit_falls_back_to_the_prior():
+    """With noise, a flat data term would pick an arbitrary focal; degenerate pairs are not
+    informative, so the estimate is the prior (bundle adjustment frees it later)."""
+    rng = np.random.default_rng(3)
+    f = 1000.0
+    K = calibration_matrix(f, W, H)
+    cams = []
+    for k in range(8):
+        a = 0.15 * k
+        cams.append(_look_at_origin(4.0 * np.array([np.cos(a), np.sin(a), 0.4])))
+    X = rng.uniform(-1, 1, (300, 3))
+    F_list = []
+    for i in range(8):
+        for j in range(i + 1, 8):
+            uv = []
+            for R, t in (cams[i], cams[j]):
+                x = (X @ R.T + t) @ K.T
+                uv.append(x[:, :2] / x[:, 2:] + rng.normal(0, 0.5, (300, 2)))
+            F, _ = cv2.findFundamentalMat(uv[0], uv[1], cv2.FM_8POINT)
+            F_list.append(F)
+    assert estimate_shared_focal(F_list, None, W, H, prior_factor=1.2) == pytest.approx(1.2 * max(W, H))
