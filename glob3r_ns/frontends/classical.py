@@ -43,6 +43,7 @@ import torch
 from glob3r_ns.calibration import estimate_shared_focal
 from glob3r_ns.geometry import project_to_so3
 from glob3r_ns.types import FramePrior, ImageSet, PairMatches, Window, WindowPrediction
+from glob3r_ns.view_graph import maximum_spanning_tree, rotation_cycle_filter
 from glob3r_ns.windows import select_keyframes
 
 __all__ = ["ClassicalFrontend", "ClassicalFrontendConfig", "Features", "PairGeometry"]
@@ -56,6 +57,11 @@ class ClassicalFrontendConfig:
 
     max_features: int = 3000
     """Most SIFT keypoints per image (strongest kept)."""
+    sift_max_side: int | None = 640
+    """SIFT runs on a grey copy whose longer side is at most this (area-downscaled; None: the
+    working resolution). Keypoints are scaled back to working-resolution pixels. SIFT's cost grows
+    with the pixel count (OpenCV doubles the image for its first octave), so this bounds the
+    extraction time; keypoint accuracy is still sub-pixel at this size."""
     contrast_threshold: float = 0.02
     """SIFT contrast threshold (OpenCV default 0.04; lower finds more features on weak texture)."""
     ratio: float = 0.85
@@ -69,6 +75,14 @@ class ClassicalFrontendConfig:
     pair when fewer than ``screen_min_matches`` survive (0 disables screening)."""
     screen_min_matches: int = 10
     """Fewest screening matches for a pair to be matched in full."""
+    exhaustive_neighbours: int = 10
+    """Exhaustive windows: each image is matched in full only with the images it shares the most
+    screening matches with (this many), plus the edges of a maximum spanning tree over the
+    screening counts so the candidate graph stays connected (0: match every pair in full)."""
+    max_cycle_error_deg: float | None = 5.0
+    """Exhaustive windows: drop pairs whose relative rotation breaks most of the triangles it
+    closes by more than this (``view_graph.rotation_cycle_filter``; rejects symmetric flips
+    before they reach the tracks). None disables the check."""
     ransac_threshold_px: float = 1.5
     """Epipolar inlier threshold in pixels (of the working resolution)."""
     ransac_confidence: float = 0.999
@@ -163,12 +177,24 @@ class ClassicalFrontend:
         """SIFT features of image ``i`` (computed once, then cached)."""
         if i not in self._features:
             grey = cv2.cvtColor(images.images[i], cv2.COLOR_RGB2GRAY)
+            h, w = grey.shape
+            side = self.config.sift_max_side
+            scale = 1.0
+            if side is not None and max(h, w) > side:
+                scale = side / max(h, w)
+                grey = cv2.resize(
+                    grey, (round(w * scale), round(h * scale)), interpolation=cv2.INTER_AREA
+                )
+            # per-axis factor from the SIFT copy back to working-resolution pixels
+            back = np.array([w / grey.shape[1], h / grey.shape[0]])
             kps, desc = self._sift.detectAndCompute(grey, None)
             if desc is None or len(kps) == 0:
                 uv, d = np.zeros((0, 2)), np.zeros((0, 128), np.float32)
             else:
                 order = np.argsort([-k.response for k in kps], kind="stable")  # strongest first
-                uv = np.array([kps[k].pt for k in order], dtype=np.float64) + 0.5  # OpenCV -> +0.5
+                # OpenCV -> +0.5 centres, then scaled: in the +0.5 convention pixel edges sit at
+                # integers, so scaling the image scales coordinates by the same factor.
+                uv = (np.array([kps[k].pt for k in order], dtype=np.float64) + 0.5) * back
                 d = _rootsift(desc[order])
             self._features[i] = Features(uv, torch.from_numpy(d).to(self.config.device))
         return self._features[i]
