@@ -1,0 +1,530 @@
+"""`ns-process-data glob3r`: images or a video in, the dataset `ns-process-data images` writes out.
+
+    ns-process-data glob3r --data IMAGES_OR_VIDEO --output-dir OUT [options]
+    ns-process-data glob3r --output-dir OUT      # the embedded synthetic scene, scored against truth
+    glob3r-process-data {images,video,...,glob3r} ...   # nerfstudio's subcommands plus ours
+
+How `ns-process-data glob3r` exists at all: nerfstudio 1.1.5 builds ns-process-data from a fixed
+tyro Union (no plugin hook). glob3r-ns therefore declares a console script with the same name,
+``ns-process-data = glob3r_ns.scripts.process_data:entrypoint``, whose entrypoint is nerfstudio's
+own union with ``glob3r`` added, so every native subcommand keeps working. glob3r-ns depends on
+nerfstudio, so pip and uv install nerfstudio first and write our script last: ours wins.
+Reinstalling nerfstudio afterwards restores nerfstudio's script (then ``glob3r-process-data
+glob3r`` still works, and reinstalling glob3r-ns brings the subcommand back); uninstalling
+glob3r-ns removes the script file (reinstall nerfstudio to get its own back).
+
+What a run does, in order, touching nothing before every input check has passed:
+1. checks the input (exists, has images / decodes as a video, output not inside it, output
+   writable) and fails with one line naming the fix and exit code 1;
+2. builds everything in a staging folder ``OUT/.glob3r-tmp-*``: ``images/`` (copies renamed
+   ``frame_00001.ext`` like nerfstudio, EXIF orientation applied, or frames sampled from the
+   video), ``images_2/4/8``, then the reconstruction and its export (``glob3r_ns.export``);
+3. moves our outputs into OUT, removing transforms.json first and writing it last, so a killed
+   run never leaves a transforms.json that points at a mix of old and new files. Files in OUT
+   that are not ours are never touched.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import os
+import shutil
+import sys
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Annotated, Literal
+
+import numpy as np
+import tyro
+from rich.console import Console
+from rich.progress import BarColumn, Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
+from rich.table import Table
+
+from glob3r_ns.export import copy_image_upright, export_reconstruction, write_downscales
+from glob3r_ns.pipeline import PipelineConfig
+from glob3r_ns.synthetic import SyntheticConfig
+from glob3r_ns.types import CameraModel
+
+__all__ = ["ProcessDataError", "ProcessGlob3r", "commands", "entrypoint", "glob3r_entrypoint"]
+
+CONSOLE = Console(width=120)
+logger = logging.getLogger(__name__)
+
+VIDEO_EXTENSIONS = (".mp4", ".mov", ".avi", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg", ".wmv", ".mts")
+STAGING_PREFIX = ".glob3r-tmp-"
+CAMERA_TYPES = {"perspective": CameraModel.OPENCV, "pinhole": CameraModel.PINHOLE}
+CAMERA_TYPES["simple_pinhole"] = CameraModel.SIMPLE_PINHOLE
+
+
+class ProcessDataError(ValueError):
+    """A problem with the user's input; the message is one line that says what to do."""
+
+
+# ----------------------------------------------------------------------------- input checks
+
+
+def _inside(child: Path, parent: Path) -> bool:
+    child, parent = child.resolve(), parent.resolve()
+    return child == parent or parent in child.parents
+
+
+def _check_writable(output_dir: Path) -> None:
+    if output_dir.exists() and not output_dir.is_dir():
+        raise ProcessDataError(
+            f"--output-dir {output_dir} is a file; pass a folder (it is created if missing)"
+        )
+    probe = output_dir
+    while not probe.exists():
+        probe = probe.parent
+    message = f"cannot write to {probe}; choose an --output-dir you can write to (or fix its permissions)"
+    if not os.access(probe, os.W_OK | os.X_OK):
+        raise ProcessDataError(message)
+    try:  # permissions can lie (root, read-only mounts): try it with a hidden file, removed at once
+        fd, name = tempfile.mkstemp(prefix=STAGING_PREFIX, dir=probe)
+        os.close(fd)
+        os.unlink(name)
+    except OSError as err:
+        raise ProcessDataError(message) from err
+
+
+def _our_output_paths(output_dir: Path) -> list[Path]:
+    names = ["images", "depth", "confidence", "sparse/0", "sparse_pc.ply", "transforms.json"]
+    names += [f"images_{2**k}" for k in range(1, 8)] + [f"depths_{2**k}" for k in range(1, 8)]
+    return [output_dir / n for n in names]
+
+
+def check_inputs(data: Path, output_dir: Path, skip_image_processing: bool) -> Literal["images", "video"]:
+    """Validate ``--data`` and ``--output-dir`` before anything is written; returns the input kind."""
+    from glob3r_ns.image_io import find_images
+
+    if not data.exists():
+        raise ProcessDataError(f"--data {data} does not exist; pass a folder of images or a video file")
+    if data.is_file():
+        if data.suffix.lower() not in VIDEO_EXTENSIONS:
+            raise ProcessDataError(
+                f"--data {data} is a file but not a video ({', '.join(VIDEO_EXTENSIONS)}); "
+                "pass a folder of images or a video file"
+            )
+        if skip_image_processing:
+            raise ProcessDataError(
+                "--skip-image-processing reuses a folder of images, not a video; drop the flag to extract frames"
+            )
+        kind: Literal["images", "video"] = "video"
+    else:
+        if not find_images(data):
+            raise ProcessDataError(
+                f"--data {data} holds no images (looked for .jpg .jpeg .png .tif .tiff .bmp .webp directly "
+                "in it); pass the folder that contains the images"
+            )
+        kind = "images"
+        if _inside(output_dir, data):
+            raise ProcessDataError(
+                f"--output-dir {output_dir} is inside the input folder {data}; choose a folder outside it, "
+                f"e.g. --output-dir {data.resolve().parent / (data.resolve().name + '_glob3r')}"
+            )
+    replaced = [p for p in _our_output_paths(output_dir) if _inside(data, p)]
+    if replaced and not (skip_image_processing and data.resolve() == (output_dir / "images").resolve()):
+        raise ProcessDataError(
+            f"--data {data} is inside {replaced[0]}, which this run replaces; move the input elsewhere "
+            "(or add --skip-image-processing to reuse OUT/images as it is)"
+        )
+    _check_writable(output_dir)
+    if kind == "video":
+        _probe_video(data)
+    return kind
+
+
+def _probe_video(path: Path) -> None:
+    import cv2
+
+    cap = cv2.VideoCapture(str(path))
+    try:
+        ok = cap.isOpened() and cap.read()[0]
+    finally:
+        cap.release()
+    if not ok:
+        raise ProcessDataError(
+            f"could not decode the video {path}; check the file plays, or convert it to frames "
+            f"(ffmpeg -i {path.name} frames/%05d.png) and pass the frames folder as --data"
+        )
+
+
+# ----------------------------------------------------------------------------- frames
+
+
+def extract_video_frames(video: Path, image_dir: Path, num_frames_target: int, progress=None) -> list[Path]:
+    """Write about ``num_frames_target`` evenly spaced frames as ``frame_00001.png ...`` (1-based,
+    nerfstudio's video naming); returns their paths in order."""
+    import cv2
+
+    cap = cv2.VideoCapture(str(video))
+    total = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
+    if total <= 0:  # unknown length: read it once to count
+        while cap.grab():
+            total += 1
+        cap.release()
+        cap = cv2.VideoCapture(str(video))
+    keep = set(
+        np.unique(np.round(np.linspace(0, total - 1, min(num_frames_target, total))).astype(int)).tolist()
+    )
+    task = progress.add_task("video frames", total=len(keep)) if progress is not None else None
+    out: list[Path] = []
+    try:
+        for index in range(total):
+            if index not in keep:
+                if not cap.grab():
+                    break
+                continue
+            ok, frame = cap.read()
+            if not ok:
+                break
+            path = image_dir / f"frame_{len(out) + 1:05d}.png"
+            if not cv2.imwrite(str(path), frame):
+                raise OSError(f"could not write {path}")
+            out.append(path)
+            if task is not None:
+                progress.advance(task)
+    finally:
+        cap.release()
+    if len(out) < 2:
+        raise ProcessDataError(
+            f"only {len(out)} frame(s) could be decoded from {video}; check the video file"
+        )
+    return out
+
+
+def copy_input_images(sources: list[Path], image_dir: Path, progress=None) -> dict[str, str]:
+    """Copy ``sources`` to ``image_dir/frame_00001<ext>, ...`` in order (nerfstudio's naming);
+    returns {source name: new name}."""
+    task = progress.add_task("copy images", total=len(sources)) if progress is not None else None
+    renamed = {}
+    for k, src in enumerate(sources):
+        name = f"frame_{k + 1:05d}{src.suffix}"
+        copy_image_upright(src, image_dir / name)
+        renamed[src.name] = name
+        if task is not None:
+            progress.advance(task)
+    return renamed
+
+
+# ----------------------------------------------------------------------------- commit
+
+
+def _remove(path: Path) -> None:
+    if path.is_dir() and not path.is_symlink():
+        shutil.rmtree(path)
+    elif path.exists() or path.is_symlink():
+        path.unlink()
+
+
+def commit_outputs(staging: Path, output_dir: Path, replace_images: bool) -> None:
+    """Move our outputs from ``staging`` into ``output_dir``: transforms.json is removed first and
+    moved in last; our stale outputs (e.g. ``images_8`` from a run with more downscales) go."""
+    (output_dir / "transforms.json").unlink(missing_ok=True)
+    for target in _our_output_paths(output_dir):
+        rel = target.relative_to(output_dir)
+        if rel.as_posix() == "transforms.json":
+            continue
+        if rel.parts[0].startswith("images") and not replace_images:
+            continue
+        source = staging / rel
+        if source.exists():
+            target.parent.mkdir(parents=True, exist_ok=True)
+            if target.exists():
+                trash = Path(tempfile.mkdtemp(prefix=STAGING_PREFIX, dir=output_dir)) / "old"
+                os.replace(target, trash)
+                os.replace(source, target)
+                shutil.rmtree(trash.parent, ignore_errors=True)
+            else:
+                os.replace(source, target)
+        elif target.exists():
+            _remove(target)
+    os.replace(staging / "transforms.json", output_dir / "transforms.json")
+
+
+# ----------------------------------------------------------------------------- the command
+
+
+def _with_device(config, device: str):
+    """A copy of a (nested) frozen dataclass config with every ``device: str`` field set."""
+    if not dataclasses.is_dataclass(config):
+        return config
+    changes = {}
+    for f in dataclasses.fields(config):
+        value = getattr(config, f.name)
+        if f.name == "device" and isinstance(value, str):
+            changes[f.name] = device
+        elif dataclasses.is_dataclass(value):
+            changes[f.name] = _with_device(value, device)
+    return dataclasses.replace(config, **changes)
+
+
+@dataclass
+class ProcessGlob3r:
+    """Glob3R global structure from motion: poses, intrinsics, sparse points and depth for a folder
+    of images or a video, written like `ns-process-data images` writes it (images/, images_2/4/8,
+    transforms.json, sparse_pc.ply, sparse/0 COLMAP model, depth/ and confidence/ when the frontend
+    gives depth). Without --data the embedded synthetic scene is processed and scored."""
+
+    output_dir: Path
+    """Path to the output directory (created if missing; only our own outputs in it are replaced)."""
+    data: Path | None = None
+    """Path the data, either a video file or a directory of images. Without it, a synthetic scene
+    with known cameras is rendered, processed and its pose error printed."""
+    num_downscales: int = 3
+    """Number of times to downscale the images. Downscales by 2 each time. For example a value of 3
+    will downscale the images by 2x, 4x, and 8x."""
+    skip_image_processing: bool = False
+    """If True, skips copying and downscaling of images and reconstructs --data in place; the
+    frames of transforms.json then name images/<original name> (pass --data OUT/images)."""
+    matching_method: Literal["sequential", "exhaustive"] | None = None
+    """ns-process-data's name for --window-mode: sequential windows over a sequence, or every pair
+    of an unordered set. When given it overrides --window-mode."""
+    camera_type: Literal["perspective", "pinhole", "simple_pinhole"] | None = None
+    """ns-process-data's camera type: perspective = OPENCV (k1, k2, p1, p2), pinhole = PINHOLE,
+    simple_pinhole = SIMPLE_PINHOLE. When given it overrides --camera-model."""
+    num_frames_target: int = 300
+    """Target number of frames to use per video, results may not be exact."""
+    gpu: bool = True
+    """If True, use the GPU when CUDA is available (frontend and bundle adjustment); else the CPU."""
+    depth_scale_to_integer_factor: float = 1000.0
+    """Depth PNG value per scene unit; nerfstudio's default depth_unit_scale_factor 1e-3 reads 1000."""
+    verbose: bool = False
+    """If True, print extra logging."""
+    pipeline: Annotated[PipelineConfig, tyro.conf.arg(name="")] = field(default_factory=PipelineConfig)
+    """Reconstruction settings (frontend, windows, keyframes, intrinsics, camera model, ...)."""
+    synthetic: SyntheticConfig = field(default_factory=SyntheticConfig)
+    """The embedded synthetic scene (used only without --data)."""
+
+    def pipeline_config(self, kind: Literal["images", "video"]) -> PipelineConfig:
+        """The pipeline config with the ns-process-data style options applied."""
+        import torch
+
+        cfg = self.pipeline
+        if kind == "video":
+            cfg = dataclasses.replace(cfg, ordered="yes")
+        if self.matching_method is not None:
+            cfg = dataclasses.replace(cfg, window_mode=self.matching_method)
+        if self.camera_type is not None:
+            cfg = dataclasses.replace(cfg, camera_model=CAMERA_TYPES[self.camera_type])
+        device = "cuda" if (self.gpu and torch.cuda.is_available()) else "cpu"
+        return _with_device(cfg, device)
+
+    def main(self) -> None:
+        """Run the command (raises ProcessDataError on bad input; see ``entrypoint``)."""
+        logging.basicConfig(level=logging.INFO if self.verbose else logging.WARNING, format="%(message)s")
+        if self.data is None:
+            self._demo()
+            return
+        self.run(self.data)
+
+    def run(self, data: Path):
+        """Process ``data`` into ``self.output_dir``; returns (PipelineResult, ExportResult, renamed)."""
+        from glob3r_ns.image_io import ImageLoadError, find_images
+        from glob3r_ns.pipeline import ReconstructionError, reconstruct
+
+        data, output_dir = Path(data), Path(self.output_dir)
+        kind = check_inputs(data, output_dir, self.skip_image_processing)
+        config = self.pipeline_config(kind)
+        created = not output_dir.exists()
+        output_dir.mkdir(parents=True, exist_ok=True)
+        for stale in output_dir.glob(STAGING_PREFIX + "*"):  # left by a killed run
+            _remove(stale)
+        staging = Path(tempfile.mkdtemp(prefix=STAGING_PREFIX, dir=output_dir))
+        t_start = time.perf_counter()
+        timings: dict[str, float] = {}
+        renamed: dict[str, str] = {}
+        try:
+            with _progress() as progress:
+                t0 = time.perf_counter()
+                if self.skip_image_processing:
+                    image_dir = data
+                else:
+                    image_dir = staging / "images"
+                    image_dir.mkdir()
+                    if kind == "video":
+                        extract_video_frames(data, image_dir, self.num_frames_target, progress)
+                    else:
+                        renamed = copy_input_images(find_images(data), image_dir, progress)
+                    timings["copy images"] = time.perf_counter() - t0
+                    t0 = time.perf_counter()
+                    write_downscales(image_dir, staging, "images", self.num_downscales)
+                    timings["downscale images"] = time.perf_counter() - t0
+                try:
+                    result = reconstruct(image_dir, None, config, progress)
+                except (ImageLoadError, ReconstructionError) as err:
+                    raise ProcessDataError(str(err)) from err
+                timings.update(result.timings)
+                t0 = time.perf_counter()
+                export = export_reconstruction(
+                    result.reconstruction,
+                    result.images,
+                    staging,
+                    depth=result.reconstruction.dense,
+                    num_downscales=self.num_downscales,
+                    copy_images=False,
+                    depth_scale_to_integer_factor=self.depth_scale_to_integer_factor,
+                )
+                commit_outputs(staging, output_dir, replace_images=not self.skip_image_processing)
+                timings["export"] = time.perf_counter() - t0
+        except BaseException:
+            shutil.rmtree(staging, ignore_errors=True)
+            if created and not any(output_dir.iterdir()):
+                output_dir.rmdir()
+            raise
+        shutil.rmtree(staging, ignore_errors=True)
+        if self.skip_image_processing and data.resolve() != (output_dir / "images").resolve():
+            CONSOLE.print(
+                f"[yellow]--skip-image-processing: transforms.json names images/<name>; copy the images of "
+                f"{data} to {output_dir / 'images'} before training[/yellow]"
+            )
+        export = dataclasses.replace(export, output_dir=output_dir)
+        self._summary(result, export, timings, time.perf_counter() - t_start)
+        return result, export, renamed
+
+    def _summary(self, result, export, timings: dict[str, float], total_s: float) -> None:
+        rec = result.reconstruction
+        n = len(rec.names)
+        colour = "green" if rec.num_registered == n else "yellow"
+        CONSOLE.rule("[bold green]ns-process-data glob3r: done")
+        CONSOLE.print(
+            f"[bold {colour}]Registered {rec.num_registered} of {n} images[/bold {colour}]; "
+            f"{export.num_points} points; mean reprojection error {export.mean_reprojection_error:.3f} px "
+            f"(full resolution); windows: {result.plan.mode} ({len(result.plan.windows)})"
+        )
+        if export.unregistered:
+            CONSOLE.print(
+                f"[yellow]Not registered (left out of transforms.json):[/yellow] {export.unregistered}"
+            )
+        table = Table(title="Time per stage")
+        table.add_column("stage")
+        table.add_column("seconds", justify="right")
+        for name, sec in timings.items():
+            table.add_row(name, f"{sec:.2f}")
+        table.add_row("[bold]total[/bold]", f"[bold]{total_s:.2f}[/bold]")
+        CONSOLE.print(table)
+        out = export.output_dir
+        depth = ", depth/ + confidence/" if export.depth_dir is not None else ""
+        CONSOLE.print(
+            f"Outputs in [bold]{out}[/bold]: transforms.json, images/ (+{self.num_downscales} downscales), "
+            f"sparse_pc.ply, sparse/0 (COLMAP){depth}"
+        )
+        CONSOLE.print(f"Next: [bold]ns-train nerfacto --data {out}[/bold]")
+        if export.depth_dir is not None:
+            CONSOLE.print(f"  or: [bold]ns-train depth-nerfacto --data {out} glob3r-data[/bold]")
+
+    def _demo(self):
+        """Render, process and score the embedded synthetic scene; returns its PoseMetrics."""
+        from glob3r_ns.evaluation.ground_truth import load_ground_truth
+        from glob3r_ns.evaluation.metrics import pose_metrics
+        from glob3r_ns.synthetic import render_scene, write_scene
+
+        synth = self.synthetic
+        CONSOLE.print(
+            f"[bold]No --data given: rendering the embedded synthetic scene[/bold] ({synth.num_images} images, "
+            f"{synth.width}x{synth.height}, trajectory {synth.trajectory})"
+        )
+        with tempfile.TemporaryDirectory(prefix="glob3r_synthetic_") as tmp:
+            image_dir = write_scene(render_scene(synth), Path(tmp))
+            result, _export, renamed = self.run(image_dir)
+            gt = load_ground_truth(Path(tmp) / "transforms.json")
+        rec = result.reconstruction
+        original = {new: old for old, new in renamed.items()}
+        names = [original[n] for n in rec.names]
+        focal = rec.cameras.params[rec.camera_of_image, 0] / result.images.scales
+        m = pose_metrics(names, rec.poses, gt, focal_pred=focal)
+        table = Table(title="Pose error against the known cameras")
+        for col in ("registered", "RRA@1", "RTA@1", "AUC@5", "AUC@30", "ATE / extent", "focal error"):
+            table.add_column(col, justify="right")
+        table.add_row(
+            f"{m.num_registered}/{m.num_images}",
+            f"{m.rra1:.3f}",
+            f"{m.rta1:.3f}",
+            f"{m.auc5:.3f}",
+            f"{m.auc30:.3f}",
+            f"{m.ate_rmse_relative:.2e}",
+            f"{100 * m.focal_error:.2f} %",
+        )
+        CONSOLE.print(table)
+        return m
+
+
+def _progress() -> Progress:
+    return Progress(
+        SpinnerColumn(),
+        TextColumn("[bold blue]{task.description}"),
+        BarColumn(),
+        TextColumn("{task.completed}/{task.total}"),
+        TimeElapsedColumn(),
+        console=CONSOLE,
+        transient=False,
+    )
+
+
+# ----------------------------------------------------------------------------- entry points
+
+
+def _import_nerfstudio_commands():
+    """nerfstudio's ``Commands`` union, or None when it cannot be imported.
+
+    nerfstudio's process_data module imports open3d at the top (for metashape); where open3d's
+    native library cannot load (e.g. libusb missing) that import fails for every subcommand. We
+    then stand in a module that raises the original error only when open3d is actually used, so
+    the subcommands that do not need it (and ours) still work.
+    """
+    try:
+        import open3d  # noqa: F401
+    except (ImportError, OSError) as err:
+        import types
+
+        message = f"open3d could not be loaded ({err}); this subcommand needs it"
+
+        class _Missing(types.ModuleType):
+            def __getattr__(self, name):
+                raise ImportError(message)
+
+        sys.modules["open3d"] = _Missing("open3d")
+    try:
+        from nerfstudio.scripts import process_data as ns_process_data
+    except Exception as err:  # noqa: BLE001 - any failure: fall back to our subcommand alone
+        logger.warning("nerfstudio's ns-process-data subcommands are unavailable: %s", err)
+        return None
+    return ns_process_data.Commands
+
+
+def commands():
+    """The tyro union: nerfstudio's process-data subcommands plus ``glob3r``."""
+    from typing import Union
+
+    ours = Annotated[ProcessGlob3r, tyro.conf.subcommand(name="glob3r")]
+    native = _import_nerfstudio_commands()
+    return ours if native is None else Union[native, ours]  # noqa: UP007 - tyro needs typing.Union
+
+
+def _run(cmd) -> int:
+    try:
+        cmd.main()
+    except (ProcessDataError, RuntimeError, ValueError, FileNotFoundError, PermissionError) as err:
+        CONSOLE.print(f"[bold red]error:[/bold red] {err}", soft_wrap=True, highlight=False)
+        return 1
+    return 0
+
+
+def entrypoint() -> None:
+    """Console scripts ``ns-process-data`` and ``glob3r-process-data``: nerfstudio's subcommands and
+    ``glob3r``. Unlike nerfstudio's, errors exit with status 1."""
+    tyro.extras.set_accent_color("bright_yellow")
+    sys.exit(_run(tyro.cli(commands())))
+
+
+def glob3r_entrypoint() -> None:
+    """Only our subcommand's options (``python -m glob3r_ns.scripts.process_data``)."""
+    tyro.extras.set_accent_color("bright_yellow")
+    sys.exit(_run(tyro.cli(ProcessGlob3r)))
+
+
+if __name__ == "__main__":
+    entrypoint()
