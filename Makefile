@@ -1,5 +1,6 @@
 # Two commands for a newcomer (see README.md):
-#   make demo   set up .venv (Python 3.11) and reconstruct the embedded synthetic scene
+#   make demo   set up .venv (Python 3.11) and run ns-process-data glob3r on the embedded
+#               synthetic scene (or on IMAGES=path/to/images)
 #   make test   run the test suite
 PYTHON ?= python3.11
 VENV := .venv
@@ -14,8 +15,9 @@ $(VENV)/.installed: pyproject.toml
 
 setup: $(VENV)/.installed
 
+IMAGES ?=
 demo: setup
-	$(VENV)/bin/glob3r-ns reconstruct --output outputs/demo
+	$(VENV)/bin/ns-process-data glob3r --output-dir outputs/demo $(if $(IMAGES),--data $(IMAGES))
 
 test: setup
 	$(VENV)/bin/python -m pytest

@@ -9,19 +9,19 @@ from __future__ import annotations
 import numpy as np
 
 __all__ = [
+    "angle_between_deg",
+    "distort",
+    "pixels_to_rays",
+    "project",
+    "project_to_so3",
+    "relative_pose",
+    "rotation_angle_deg",
     "skew",
     "so3_exp",
     "so3_log",
-    "project_to_so3",
-    "rotation_angle_deg",
-    "angle_between_deg",
-    "relative_pose",
-    "distort",
-    "undistort",
-    "pixels_to_rays",
-    "project",
-    "umeyama",
     "triangulate_dlt",
+    "umeyama",
+    "undistort",
 ]
 
 

@@ -24,18 +24,18 @@ import numpy as np
 __all__ = [
     "CameraModel",
     "Cameras",
-    "ImageSet",
-    "Window",
-    "WindowPlan",
-    "PairMatches",
+    "DenseDepth",
     "FramePrior",
-    "WindowPrediction",
-    "Tracks",
-    "ViewGraphEdge",
-    "ViewGraph",
+    "ImageSet",
+    "PairMatches",
     "Poses",
     "Reconstruction",
-    "DenseDepth",
+    "Tracks",
+    "ViewGraph",
+    "ViewGraphEdge",
+    "Window",
+    "WindowPlan",
+    "WindowPrediction",
 ]
 
 

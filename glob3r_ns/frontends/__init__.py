@@ -7,7 +7,7 @@ describes.
 
 from __future__ import annotations
 
-from typing import Annotated, Union
+from typing import Annotated
 
 import tyro
 
@@ -17,10 +17,10 @@ from glob3r_ns.frontends.pi3x import Pi3XFrontendConfig, make_pi3x_frontend
 
 __all__ = ["Frontend", "FrontendConfig", "make_frontend"]
 
-FrontendConfig = Union[
-    Annotated[ClassicalFrontendConfig, tyro.conf.subcommand("classical")],
-    Annotated[Pi3XFrontendConfig, tyro.conf.subcommand("pi3x")],
-]
+FrontendConfig = (
+    Annotated[ClassicalFrontendConfig, tyro.conf.subcommand("classical")]
+    | Annotated[Pi3XFrontendConfig, tyro.conf.subcommand("pi3x")]
+)
 
 
 def make_frontend(config: ClassicalFrontendConfig | Pi3XFrontendConfig) -> Frontend:

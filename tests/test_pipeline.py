@@ -1,0 +1,145 @@
+"""End to end: synthetic scenes with known cameras, a real set, and bad input."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from glob3r_ns.evaluation.ground_truth import load_ground_truth
+from glob3r_ns.evaluation.metrics import pose_metrics
+from glob3r_ns.image_io import ImageLoadError, load_image_set
+from glob3r_ns.pipeline import PipelineConfig, ReconstructionError, reconstruct, run_pipeline
+from glob3r_ns.synthetic import SyntheticConfig, render_scene, write_scene
+
+DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+
+
+@pytest.fixture(scope="module")
+def orbit(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("orbit")
+    scene = render_scene(SyntheticConfig(num_images=14, width=320, height=240, seed=3))
+    write_scene(scene, folder)
+    return folder, scene
+
+
+def _score(result, gt_path):
+    rec = result.reconstruction
+    gt = load_ground_truth(gt_path)
+    focal = rec.cameras.params[rec.camera_of_image, 0] / result.images.scales
+    return pose_metrics(rec.names, rec.poses, gt, focal_pred=focal)
+
+
+def test_synthetic_end_to_end_matches_truth(orbit, tmp_path):
+    folder, _ = orbit
+    out = tmp_path / "out"
+    result = reconstruct(folder / "images", out, PipelineConfig())
+    m = _score(result, folder / "transforms.json")
+    assert m.num_registered == m.num_images == 14
+    assert m.rra1 == 1.0 and m.rta1 >= 0.95, m
+    assert m.auc5 > 0.85, m
+    assert m.focal_error < 0.01, m
+    assert m.ate_rmse_relative < 0.01, m
+    assert result.mean_reprojection_error < 1.0
+    assert (out / "transforms.json").is_file() and (out / "sparse_pc.ply").is_file()
+    assert (out / "sparse" / "0" / "images.bin").is_file()
+    assert set(result.timings) >= {
+        "load images",
+        "tracks",
+        "rotation averaging",
+        "global positioning",
+        "bundle adjustment",
+        "export",
+    }
+
+
+def test_inputs_never_modified(orbit, tmp_path):
+    folder, _ = orbit
+    before = {p: p.stat().st_mtime_ns for p in (folder / "images").iterdir()}
+    reconstruct(folder / "images", tmp_path / "o", PipelineConfig())
+    after = {p: p.stat().st_mtime_ns for p in (folder / "images").iterdir()}
+    assert before == after
+
+
+def test_duplicated_frames_register_at_the_same_pose(orbit, tmp_path):
+    folder, _ = orbit
+    dup = tmp_path / "dup"
+    dup.mkdir()
+    names = sorted(p.name for p in (folder / "images").iterdir())[:8]
+    for n in names:
+        (dup / n).write_bytes((folder / "images" / n).read_bytes())
+    (dup / "zz_copy.png").write_bytes((folder / "images" / names[3]).read_bytes())
+    result = reconstruct(dup, None, PipelineConfig())
+    rec = result.reconstruction
+    assert rec.num_registered == 9
+    a, b = rec.names.index(names[3]), rec.names.index("zz_copy.png")
+    c = rec.poses.centers
+    extent = np.ptp(c[rec.poses.registered], axis=0).max()
+    assert np.linalg.norm(c[a] - c[b]) < 0.02 * extent
+    from glob3r_ns.geometry import rotation_angle_deg
+
+    assert rotation_angle_deg(rec.poses.R[a] @ rec.poses.R[b].T) < 0.5
+
+
+def test_non_overlapping_images_keep_largest_component(orbit, tmp_path):
+    folder, _ = orbit
+    mixed = tmp_path / "mixed"
+    mixed.mkdir()
+    for p in sorted((folder / "images").iterdir())[:8]:
+        (mixed / p.name).write_bytes(p.read_bytes())
+    rng = np.random.default_rng(0)
+    for k in range(2):  # unrelated images: smooth random colour fields, nothing in common
+        noise = rng.integers(0, 255, (12, 16, 3), dtype=np.uint8)
+        Image.fromarray(noise).resize((320, 240), Image.BICUBIC).save(mixed / f"unrelated_{k}.png")
+    result = reconstruct(mixed, None, PipelineConfig())
+    assert result.reconstruction.num_registered == 8
+    assert set(result.dropped_images) == {"unrelated_0.png", "unrelated_1.png"}
+
+
+def test_textureless_images_fail_with_a_clear_message(tmp_path):
+    for k in range(4):
+        Image.fromarray(np.full((120, 160, 3), 128, np.uint8)).save(tmp_path / f"flat_{k}.png")
+    with pytest.raises(ReconstructionError, match="textureless"):
+        reconstruct(tmp_path, None, PipelineConfig())
+
+
+def test_empty_folder_and_single_image(tmp_path):
+    with pytest.raises(ImageLoadError):
+        reconstruct(tmp_path, None, PipelineConfig())
+    Image.fromarray(np.zeros((10, 10, 3), np.uint8)).save(tmp_path / "one.png")
+    with pytest.raises(ImageLoadError):
+        reconstruct(tmp_path, None, PipelineConfig())
+
+
+def test_pure_rotation_gives_correct_rotations(tmp_path):
+    """A pan from one centre: translation is undetermined, rotations must still be right."""
+    scene = render_scene(SyntheticConfig(num_images=8, width=320, height=240, seed=5, trajectory="rotation"))
+    write_scene(scene, tmp_path)
+    result = reconstruct(tmp_path / "images", None, PipelineConfig())
+    rec = result.reconstruction
+    assert rec.num_registered >= 6
+    m = _score(result, tmp_path / "transforms.json")
+    assert m.rra5 >= 0.9, m
+
+
+@pytest.mark.realdata
+@pytest.mark.slow
+def test_real_fountain_all_registered_and_accurate():
+    folder = DATA / "strecha_fountain_p11_x4"
+    if not folder.is_dir():
+        pytest.skip(f"real data not found at {folder}")
+    images = load_image_set(folder / "images", 1024)
+    result = run_pipeline(images, PipelineConfig())
+    m = _score(result, folder / "transforms.json")
+    assert m.num_registered == m.num_images
+    assert m.auc30 > 0.95, m
+    assert m.rra1 > 0.9, m
+
+
+def test_config_is_frozen_and_replaceable():
+    cfg = PipelineConfig()
+    cfg2 = replace(cfg, window_size=10)
+    assert cfg.window_size == 20 and cfg2.window_size == 10
