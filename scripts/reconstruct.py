@@ -60,12 +60,11 @@ class Reconstruct:
             f"trajectory {self.synthetic.trajectory})"
         )
         with tempfile.TemporaryDirectory(prefix="glob3r_synthetic_") as tmp:
-            scene_dir = write_scene(render_scene(self.synthetic), Path(tmp))
-            image_dir = scene_dir / "images" if (scene_dir / "images").is_dir() else scene_dir
+            image_dir = write_scene(render_scene(self.synthetic), Path(tmp))  # returns tmp/images
             result = run_and_report(image_dir, self.output, self.pipeline)
             if result is None:
                 return 1
-            gt = load_ground_truth(scene_dir / "transforms.json")
+            gt = load_ground_truth(Path(tmp) / "transforms.json")
         rec = result.reconstruction
         m = pose_metrics(
             rec.names,

@@ -1,0 +1,45 @@
+"""`glob3r-ns reconstruct` as a user runs it (subprocess)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pycolmap
+import pytest
+
+CLI = [sys.executable, "-m", "glob3r_ns.scripts.reconstruct", "reconstruct"]
+
+
+def _run(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([*CLI, *args], capture_output=True, text=True, timeout=900, check=False)
+
+
+@pytest.mark.slow
+def test_demo_on_the_embedded_scene(tmp_path):
+    out = tmp_path / "demo"
+    res = _run("--output", str(out), "--synthetic.num-images", "8")
+    assert res.returncode == 0, res.stdout + res.stderr
+    assert "Pose error against the known cameras" in res.stdout
+    assert "Registered 8 of 8 images" in res.stdout
+    assert "ns-train nerfacto --data" in res.stdout
+    meta = json.loads((out / "transforms.json").read_text())
+    assert len(meta["frames"]) == 8 and meta["ply_file_path"] == "sparse_pc.ply"
+    rec = pycolmap.Reconstruction(str(out / "sparse" / "0"))
+    assert rec.num_reg_images() == 8
+
+
+def test_missing_folder_is_a_clear_error(tmp_path):
+    res = _run("--images", str(tmp_path / "nope"), "--output", str(tmp_path / "out"))
+    assert res.returncode == 1
+    assert "nope" in res.stdout + res.stderr
+    assert not (tmp_path / "out" / "transforms.json").exists()
+
+
+def test_help_lists_options():
+    res = _run("--help")
+    assert res.returncode == 0
+    for opt in ("--images", "--output", "--pipeline.window-size", "--pipeline.intrinsics"):
+        assert opt in res.stdout
