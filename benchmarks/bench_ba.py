@@ -114,7 +114,7 @@ def main() -> None:
     parser.add_argument("--device", default="cpu", help="'cuda': compare our solver on CPU and CUDA")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
-    cfg = BAConfig(loss=args.loss, loss_scale_px=args.loss_scale)
+    cfg = BAConfig(loss=args.loss, loss_scale_px=args.loss_scale, num_threads=args.threads)
 
     if args.device != "cpu":
         print(

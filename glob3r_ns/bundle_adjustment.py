@@ -25,9 +25,13 @@ single focal length moves ``fx`` and ``fy`` together); points are world coordina
 
 Solver: Ceres' Levenberg-Marquardt trust region (diagonal damping ``diag(J^T J) / radius``,
 clamped to [1e-6, 1e32], radius update by the gain ratio). Each step eliminates the points with
-batched 3x3 inverses, assembles the reduced camera system densely (block sums over observation
-pairs that share a point, with ``index_add_``) and solves it by Cholesky
-(``torch.linalg.cholesky_ex``, no host sync); points are back-substituted. Step acceptance and
+batched 3x3 inverses and assembles the reduced camera system densely in image blocks over
+per-image "virtual" camera variables (pose and the image's intrinsics, folded onto the shared
+intrinsics at the end): each image's own block is one matrix product over its contiguous
+observations, each image pair's block one batched product over the observation pairs that share
+a point; per-point and per-image sums are sparse 0/1 (CSR) matrix products. The system is
+solved by Cholesky (``torch.linalg.cholesky_ex``, no host sync); points are back-substituted.
+The Jacobian of every observation is one fused (O, 2, c + 4) tensor. Step acceptance and
 trust-region updates happen on the device with ``torch.where``; the host reads one flag every
 ``check_every`` iterations to stop early, and iterations after convergence are masked no-ops, so
 the result does not depend on ``check_every``.
@@ -36,6 +40,8 @@ the result does not depend on ``check_every``.
 from __future__ import annotations
 
 import logging
+import warnings
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 import numpy as np
@@ -88,6 +94,9 @@ class BAConfig:
     """Torch device the solver runs on ('cpu', 'cuda', 'cuda:1', ...)."""
     dtype: str = "float64"
     """Floating point type of the solve: 'float64' (default) or 'float32'."""
+    num_threads: int = 1
+    """CPU threads torch may use during a CPU solve (restored afterwards); 0 keeps torch's setting. The
+    per-observation tensors are small, so one thread is fastest unless the CPU is idle and the problem large."""
 
 
 @dataclass(frozen=True)
@@ -296,7 +305,12 @@ def _pair_buckets(a: np.ndarray, b: np.ndarray, key: np.ndarray, N: int, pad: in
 
 @dataclass
 class _Problem:
-    """Index structures of one adjustment (tensors on the solve device)."""
+    """Index structures of one adjustment (tensors on the solve device).
+
+    Observations are reordered by (image, point) so that each image's are contiguous; the
+    camera-side variables of an observation are the ``c = 6 + k`` "virtual" variables of its
+    image (pose, then its camera's free intrinsics), folded onto the true variables
+    ``[poses (6 N), intrinsics (k C)]`` by ``vmap``."""
 
     img: torch.Tensor  # (O,) compact image index of each active observation
     cam: torch.Tensor  # (O,) compact camera index
@@ -304,30 +318,36 @@ class _Problem:
     uv: torch.Tensor  # (O, 2)
     w: torch.Tensor  # (O,) confidence weights
     A: torch.Tensor  # (k, 8) free-intrinsics map
+    intr_cols: tuple[tuple[int, ...], ...]  # the OpenCV params each free intrinsic moves (rows of A)
     N: int
     C: int
     P: int
     pose_free: torch.Tensor  # (N, 6) bool
     intr_free: torch.Tensor  # (C, k) bool
     pt_free: torch.Tensor  # (P,) bool (points with observations, unless fix_points)
-    # pose-pose pairs (observations of one point in two images), oriented img[a] < img[b]
-    # image pair blocks in buckets of similar size: (first images (u,), second images (u,),
-    # observation indices of the pairs (u, m) for the first and second image, padded with O)
+    by_point: torch.Tensor  # (P, O) sparse CSR 0/1: sums over the observations of each point
+    by_image: torch.Tensor  # (N, O) sparse CSR 0/1: sums over the observations of each image
+    vmap: torch.Tensor  # (N c,) true variable of each virtual camera-side variable
+    fold: bool  # vmap is not the identity (intrinsics are refined)
+    img_slices: list[tuple[int, int]]  # (N,) [start, end) of each image's observations
+    # pairs of observations of one point in two images (oriented img[a] <= img[b]), in buckets of
+    # image-pair blocks of similar size: (block index i * N + j (u,), block index j * N + i (u,),
+    # first observations (u, m), second observations (u, m)), padded with O
     pp_buckets: list[tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]]
-    # (point, camera) groups: q_of_obs (O,), q_pt (Q,), q_cam (Q,)
-    q_of_obs: torch.Tensor
-    Q: int
-    oq_o: torch.Tensor  # pose-intrinsic pairs (observation, group of the same point)
-    oq_q: torch.Tensor
-    oq_key: torch.Tensor  # index of the (image, camera) block
-    pi_i: torch.Tensor
-    pi_c: torch.Tensor
-    jtj_pi_key: torch.Tensor  # (O,) (image, own camera) block of each observation
-    qq_a: torch.Tensor  # intrinsic-intrinsic pairs of groups of the same point (ordered, with diagonal)
-    qq_b: torch.Tensor
-    qq_key: torch.Tensor
-    ii_a: torch.Tensor
-    ii_b: torch.Tensor
+
+
+def _segment_matrix(group: np.ndarray, n: int, device: torch.device, dtype: torch.dtype) -> torch.Tensor:
+    """(n, O) sparse CSR 0/1 matrix whose product with an (O, d) tensor sums rows by ``group``."""
+    order = np.argsort(group, kind="stable")
+    crow = np.r_[0, np.cumsum(np.bincount(group, minlength=n))]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)  # "CSR support is in beta"
+        return torch.sparse_csr_tensor(
+            torch.as_tensor(crow, dtype=torch.long, device=device),
+            torch.as_tensor(order, dtype=torch.long, device=device),
+            torch.ones(group.shape[0], dtype=dtype, device=device),
+            (n, group.shape[0]),
+        )
 
 
 def _build_problem(
@@ -339,19 +359,23 @@ def _build_problem(
     device: torch.device,
     dtype: torch.dtype,
 ) -> tuple[_Problem, np.ndarray, np.ndarray, np.ndarray]:
-    """Returns the problem, the active observation mask (O,), the active image ids (N,) and the
-    active camera ids (C,)."""
+    """Returns the problem, the input index (O,) of each solver observation (in solver order),
+    the active image ids (N,) and the active camera ids (C,)."""
     registered = np.asarray(poses.registered, bool)
     image_ids = np.asarray(tracks.image_ids, np.int64)
     active = registered[image_ids] & np.isfinite(tracks.uv).all(1)
-    img_full = image_ids[active]
+    pt_all = np.asarray(tracks.point_ids, np.int64)
+    obs = np.flatnonzero(active)
+    obs = obs[np.lexsort((pt_all[obs], image_ids[obs]))]  # by image, then point
+    img_full = image_ids[obs]
     images, img = np.unique(img_full, return_inverse=True)
     cam_full = np.asarray(camera_of_image, np.int64)[img_full]
     cams, cam = np.unique(cam_full, return_inverse=True)
-    pt = np.asarray(tracks.point_ids, np.int64)[active]
-    N, C, P = images.shape[0], cams.shape[0], tracks.num_points
+    pt = pt_all[obs]
+    N, C, P, O = images.shape[0], cams.shape[0], tracks.num_points, obs.shape[0]
     A = free_intrinsics(cameras.model, config)
     k = A.shape[0]
+    c = 6 + k
 
     pose_free = np.full((N, 6), not config.fix_poses)
     const = np.isin(images, np.asarray(config.constant_images, np.int64))
@@ -374,20 +398,19 @@ def _build_problem(
     if config.fix_points:
         pt_free[:] = False
 
-    # pose-pose pairs of observations of the same point, oriented so that img[a] < img[b]
+    # virtual camera-side variables (image i, v) -> true variable index
+    cam_of_img = np.zeros(N, np.int64)
+    cam_of_img[img] = cam
+    v = np.arange(c)
+    vmap = np.where(v < 6, 6 * np.arange(N)[:, None] + v, 6 * N + k * cam_of_img[:, None] + v - 6)
+
+    # pairs of observations of the same point, oriented so that img[a] <= img[b]
     order = np.argsort(pt, kind="stable")
     a, b = _pairs_within_groups(order, pt[order])
     swap = img[a] > img[b]
     a, b = np.where(swap, b, a), np.where(swap, a, b)
-    pp_buckets = _pair_buckets(a, b, img[a] * N + img[b], N, pad=img.shape[0])
-    # (point, camera) groups and the pairs that couple poses and intrinsics
-    groups, q_of_obs = np.unique(pt * C + cam, return_inverse=True)
-    q_pt, q_cam = groups // C, groups % C
-    oq_o, oq_q = _cross_groups(pt, q_pt)
-    pi_keys = np.r_[img[oq_o] * C + q_cam[oq_q], img * C + cam]
-    pi_blocks, pi_key = np.unique(pi_keys, return_inverse=True)
-    qq_a, qq_b = _cross_groups(q_pt, q_pt)
-    ii_blocks, qq_key = np.unique(q_cam[qq_a] * C + q_cam[qq_b], return_inverse=True)
+    pp_buckets = _pair_buckets(a, b, img[a] * N + img[b], N, pad=O)
+    bounds = np.r_[0, np.cumsum(np.bincount(img, minlength=N))]
 
     def T(x, dt=torch.long):
         return torch.as_tensor(np.ascontiguousarray(x), dtype=dt, device=device)
@@ -396,45 +419,103 @@ def _build_problem(
         img=T(img),
         cam=T(cam),
         pt=T(pt),
-        uv=T(tracks.uv[active], dtype),
-        w=T(tracks.confidence[active], dtype),
+        uv=T(tracks.uv[obs], dtype),
+        w=T(tracks.confidence[obs], dtype),
         A=T(A, dtype),
+        intr_cols=tuple(tuple(int(m) for m in np.flatnonzero(row)) for row in A),
         N=N,
         C=C,
         P=P,
         pose_free=T(pose_free, torch.bool),
         intr_free=T(intr_free, torch.bool),
         pt_free=T(pt_free, torch.bool),
-        pp_buckets=[tuple(T(x) for x in bucket) for bucket in pp_buckets],
-        q_of_obs=T(q_of_obs),
-        Q=int(groups.shape[0]),
-        oq_o=T(oq_o),
-        oq_q=T(oq_q),
-        oq_key=T(pi_key[: oq_o.shape[0]]),
-        pi_i=T(pi_blocks // C),
-        pi_c=T(pi_blocks % C),
-        jtj_pi_key=T(pi_key[oq_o.shape[0] :]),
-        qq_a=T(qq_a),
-        qq_b=T(qq_b),
-        qq_key=T(qq_key),
-        ii_a=T(ii_blocks // C),
-        ii_b=T(ii_blocks % C),
+        by_point=_segment_matrix(pt, P, device, dtype),
+        by_image=_segment_matrix(img, N, device, dtype),
+        vmap=T(vmap.reshape(-1)),
+        fold=k > 0,
+        img_slices=[(int(bounds[i]), int(bounds[i + 1])) for i in range(N)],
+        pp_buckets=[(T(bi * N + bj), T(bj * N + bi), T(ia), T(ib)) for bi, bj, ia, ib in pp_buckets],
     )
-    return prob, active, images, cams
+    return prob, obs, images, cams
 
 
 # --------------------------------------------------------------------------------------------
 # The solver (torch, on the device)
 
 
-def _residuals(prob: _Problem, R, t, params, X, jacobians: bool):
-    out = project_with_jacobians(R[prob.img], t[prob.img], params[prob.cam], X[prob.pt], jacobians)
-    if not jacobians:
-        return out - prob.uv
-    uv, J_rot, J_t, J8, J_pt = out
-    J_pose = torch.cat([J_rot, J_t], -1)  # (O, 2, 6)
-    J_intr = J8 @ prob.A.T  # (O, 2, k)
-    return uv - prob.uv, J_pose, J_intr, J_pt
+def _linearise(prob: _Problem, R, t, params, X) -> torch.Tensor:
+    """(O, 2, 3 + 1 + c) Jacobians and residual of each observation's two pixel rows, columns
+    ``[point (3), residual (1), rotation update (3), translation (3), free intrinsics (k)]``
+    (the same derivatives as ``project_with_jacobians``, fused into one tensor)."""
+    Ro, X_o = _take(R, prob.img), _take(X, prob.pt)
+    RX = (Ro @ X_o[..., None])[..., 0]
+    Xc = RX + _take(t, prob.img)
+    z = Xc[:, 2]
+    z = torch.where(z.abs() < 1e-12, torch.full_like(z, 1e-12), z)
+    iz = 1.0 / z
+    x, y = Xc[:, 0] * iz, Xc[:, 1] * iz
+    fx, fy, cx, cy, k1, k2, p1, p2 = _take(params, prob.cam).unbind(-1)
+    xx, yy, xy = x * x, y * y, x * y
+    r2 = xx + yy
+    radial = 1.0 + k1 * r2 + k2 * r2 * r2
+    xd = x * radial + 2.0 * p1 * xy + p2 * (r2 + 2.0 * xx)
+    yd = y * radial + p1 * (r2 + 2.0 * yy) + 2.0 * p2 * xy
+    res = torch.stack([fx * xd + cx, fy * yd + cy], -1) - prob.uv
+    dr = 2.0 * (k1 + 2.0 * k2 * r2)
+    dxx = radial + xx * dr + 2.0 * p1 * y + 6.0 * p2 * x
+    dxy = xy * dr + 2.0 * p1 * x + 2.0 * p2 * y
+    dyy = radial + yy * dr + 6.0 * p1 * y + 2.0 * p2 * x
+    fxz, fyz = fx * iz, fy * iz
+    J_cam = torch.stack(
+        [dxx * fxz, dxy * fxz, -(dxx * x + dxy * y) * fxz, dxy * fyz, dyy * fyz, -(dxy * x + dyy * y) * fyz],
+        -1,
+    ).reshape(-1, 2, 3)
+    J_pt = J_cam @ Ro
+    J_rot = torch.linalg.cross(RX[:, None, :].expand_as(J_cam), J_cam, dim=-1)  # -(J_cam [R X]_x)
+    # d pixel / d OpenCV param m (u row, v row); None is an exact zero
+    one = None
+    u8 = (
+        lambda: xd,
+        None,
+        lambda: one,
+        None,
+        lambda: fx * x * r2,
+        lambda: fx * x * r2 * r2,
+        lambda: fx * 2.0 * xy,
+        lambda: fx * (r2 + 2.0 * xx),
+    )
+    v8 = (
+        None,
+        lambda: yd,
+        None,
+        lambda: one,
+        lambda: fy * y * r2,
+        lambda: fy * y * r2 * r2,
+        lambda: fy * (r2 + 2.0 * yy),
+        lambda: fy * 2.0 * xy,
+    )
+    if any(m in (2, 3) for cols in prob.intr_cols for m in cols):
+        one = torch.ones_like(x)
+    zero = torch.zeros_like(x)
+    cols = []
+    for row in (u8, v8):
+        for ms in prob.intr_cols:
+            terms = [row[m]() for m in ms if row[m] is not None]
+            cols.append(sum(terms[1:], terms[0]) if terms else zero)
+    parts = [J_pt, res[..., None], J_rot, J_cam]
+    if cols:
+        parts.append(torch.stack(cols, -1).reshape(-1, 2, len(prob.intr_cols)))
+    return torch.cat(parts, -1)
+
+
+def _residuals(prob: _Problem, R, t, params, X, jacobians: bool) -> torch.Tensor:
+    """(O, 2) residuals, or with ``jacobians`` the (O, 2, c + 4) tensor of ``_linearise``."""
+    if jacobians:
+        return _linearise(prob, R, t, params, X)
+    uv = project_with_jacobians(
+        _take(R, prob.img), _take(t, prob.img), _take(params, prob.cam), _take(X, prob.pt), False
+    )
+    return uv - prob.uv
 
 
 def _cost(prob: _Problem, r: torch.Tensor, config: BAConfig):
@@ -442,105 +523,96 @@ def _cost(prob: _Problem, r: torch.Tensor, config: BAConfig):
     return 0.5 * (prob.w * rho).sum(), prob.w * drho
 
 
+def _take(x: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    """``x[index]`` for a 1-D or 2-D index into dim 0 (index_select: much faster on the CPU)."""
+    return torch.index_select(x, 0, index.reshape(-1)).reshape(index.shape + x.shape[1:])
+
+
 def _zeros(*shape, like: torch.Tensor) -> torch.Tensor:
     return torch.zeros(shape, dtype=like.dtype, device=like.device)
 
 
-def _solve_step(prob: _Problem, r, J_pose, J_intr, J_pt, wr, mu):
+def _solve_step(prob: _Problem, Jr: torch.Tensor, wr: torch.Tensor, mu: torch.Tensor):
     """One damped Gauss-Newton step by the Schur complement over points.
 
-    Returns (d_pose (N, 6), d_intr (C, k), d_pt (P, 3), gradient max-norm, model cost decrease,
-    ok flag). ``mu`` is the LM damping (1 / trust radius), a 0-d tensor."""
+    Jr: (O, 2, c + 4) from ``_linearise``; wr: (O,) IRLS weights; ``mu`` the LM damping
+    (1 / trust radius), a 0-d tensor. Returns (d_pose (N, 6), d_intr (C, k), d_pt (P, 3),
+    gradient max-norm, model cost decrease, ok flag)."""
     N, C, P, k = prob.N, prob.C, prob.P, prob.A.shape[0]
-    c = 6 + k  # camera-side variables of one observation: pose, then its camera's intrinsics
-    dev = r.device
-    # all per-observation blocks of J^T W J and J^T W r at once, from the two residual rows
-    J = torch.cat([J_pose, J_intr, J_pt], -1)  # (O, 2, c + 3)
-    WJ = wr[:, None, None] * J
-    Wr = wr[:, None] * r  # (O, 2)
-    H_o = J[:, 0, :, None] * WJ[:, 0, None, :] + J[:, 1, :, None] * WJ[:, 1, None, :]  # (O, c+3, c+3)
-    g_o = J[:, 0] * Wr[:, :1] + J[:, 1] * Wr[:, 1:]  # (O, c + 3)
+    c = 6 + k
+    O = Jr.shape[0]
+    n = 6 * N + k * C
+    WJr = wr[:, None, None] * Jr  # (O, 2, c + 4): weighted Jacobian and weighted residual
+    J_pt, J_c, Wr, WJ_c = Jr[:, :, :3], Jr[:, :, 4:], WJr[:, :, 3], WJr[:, :, 4:]
+    ptf = prob.pt_free.to(Jr.dtype)
+    fm = torch.cat([prob.pose_free.reshape(-1), prob.intr_free.reshape(-1)]).to(Jr.dtype)
 
-    pf, itf, ptf = (m.to(r.dtype) for m in (prob.pose_free, prob.intr_free, prob.pt_free))
-    Hpp = _zeros(P, 3, 3, like=r).index_add_(0, prob.pt, H_o[:, c:, c:])
-    bp = -_zeros(P, 3, like=r).index_add_(0, prob.pt, g_o[:, c:]) * ptf[:, None]
-    Hpose = _zeros(N, 6, 6, like=r).index_add_(0, prob.img, H_o[:, :6, :6])
-    bpose = -_zeros(N, 6, like=r).index_add_(0, prob.img, g_o[:, :6]) * pf
-    Hii = _zeros(C, k, k, like=r).index_add_(0, prob.cam, H_o[:, 6:c, 6:c])
-    bi = -_zeros(C, k, like=r).index_add_(0, prob.cam, g_o[:, 6:c]) * itf
-    # gradients of held parameters are zeroed above, so the gradient test and the step ignore them
-    gmax = torch.cat([bp.abs().reshape(-1), bpose.abs().reshape(-1), bi.abs().reshape(-1)]).max()
-
-    # LM damping on the diagonal: mu * clamp(diag(J^T W J), 1e-6, 1e32), as Ceres does
-    def damp(H):
-        d = torch.diagonal(H, dim1=-2, dim2=-1)
-        return H + torch.diag_embed(mu * d.clamp(1e-6, 1e32))
+    # per observation  J_pt^T W [J_pt, r]  (O, 3, 4), summed per point: H_pp and g_p
+    T = J_pt[:, 0, :, None] * WJr[:, 0, None, :4] + J_pt[:, 1, :, None] * WJr[:, 1, None, :4]
+    Tp = (prob.by_point @ T.reshape(O, 12)).reshape(P, 3, 4)
+    Hpp, gp = Tp[:, :, :3], Tp[:, :, 3] * ptf[:, None]
+    # camera-point coupling E^T = J_pt^T W J_c (O, 3, c), in a buffer padded with a zero row
+    E_pad = torch.empty(O + 1, 3, c, dtype=Jr.dtype, device=Jr.device)
+    E_pad[O] = 0.0
+    Et = E_pad[:O]
+    torch.mul(J_pt[:, 0, :, None], WJ_c[:, 0, None, :], out=Et)
+    Et.addcmul_(J_pt[:, 1, :, None], WJ_c[:, 1, None, :])
+    # camera side: diag(J_c^T W J_c) and J_c^T W r per image, folded onto the true variables
+    DG = prob.by_image @ torch.cat([(J_c * WJ_c).sum(1), (J_c * Wr[..., None]).sum(1)], 1)
+    if prob.fold:
+        diag_c = _zeros(n, like=Jr).index_add_(0, prob.vmap, DG[:, :c].reshape(-1))
+        g_c = _zeros(n, like=Jr).index_add_(0, prob.vmap, DG[:, c:].reshape(-1))
+    else:
+        diag_c, g_c = DG[:, :c].reshape(-1), DG[:, c:].reshape(-1)
+    # gradients of held parameters are zeroed, so the gradient test and the step ignore them
+    gmax = torch.maximum((g_c * fm).abs().max(), gp.abs().max())
 
     # held points get an identity block and are not eliminated (their step is exactly 0)
-    eye3 = torch.eye(3, dtype=r.dtype, device=dev)
-    Hinv = _inv3(torch.where(prob.pt_free[:, None, None], damp(Hpp), eye3)) * ptf[:, None, None]
-    E = H_o[:, :c, c:]  # (O, c, 3) camera-point coupling
-    F = E @ Hinv[prob.pt]  # (O, c, 3) = E Hpp^-1
-    F_pose, E_pose = F[:, :6], E[:, :6]
+    eye3 = torch.eye(3, dtype=Jr.dtype, device=Jr.device)
+    Hd = Hpp + torch.diag_embed(mu * torch.diagonal(Hpp, dim1=-2, dim2=-1).clamp(1e-6, 1e32))
+    Hinv = _inv3(torch.where(prob.pt_free[:, None, None], Hd, eye3)) * ptf[:, None, None]
 
-    # reduced camera system  S = H_cc - E Hpp^-1 E^T,  rhs = b_c - E Hpp^-1 b_p
-    ar = torch.arange(N, device=dev)
-    S_pp = _zeros(N, 6, N, 6, like=r)
-    S_pp[ar, :, ar, :] = damp(Hpose) - _zeros(N, 6, 6, like=r).index_add_(
-        0, prob.img, F_pose @ E_pose.transpose(1, 2)
-    )
-    # off-diagonal pose blocks: sum over shared points of F_ip E_jp^T, one (6 x 3m)(3m x 6) product
-    # per image pair (padding rows are zero)
-    FT = torch.cat([F_pose.transpose(1, 2), _zeros(1, 3, 6, like=r)])  # (O + 1, 3, 6)
-    ET = torch.cat([E_pose.transpose(1, 2), _zeros(1, 3, 6, like=r)])
-    for bi_, bj_, ia, ib in prob.pp_buckets:
+    # reduced camera system  S = H_cc - E Hpp^-1 E^T,  rhs = b_c - E Hpp^-1 b_p  over the virtual
+    # variables, in (N * N, c, c) image blocks; F^T = Hpp^-1 E^T, padded with a zero row
+    F_pad = torch.empty(O + 1, 3, c, dtype=Jr.dtype, device=Jr.device)
+    F_pad[O] = 0.0
+    torch.matmul(_take(Hinv.transpose(1, 2), prob.pt), Et, out=F_pad[:O])
+    own = []
+    for s, e in prob.img_slices:  # own blocks of each image (its observations are contiguous)
+        D = Jr[s:e, :, 4:].reshape(-1, c).T @ WJr[s:e, :, 3:].reshape(-1, c + 1)  # [g, J_c^T W J_c]
+        D[:, 1:].addmm_(F_pad[s:e].reshape(-1, c).T, E_pad[s:e].reshape(-1, c), alpha=-1.0)
+        own.append(D)
+    D = torch.stack(own)  # (N, c, 1 + c)
+    Fg = prob.by_image @ (F_pad[:O] * _take(gp, prob.pt)[:, :, None]).sum(1)  # (N, c) sum of E Hpp^-1 g_p
+    rhs = (Fg - D[:, :, 0]).reshape(-1)
+    S_blocks = _zeros(N * N, c, c, like=Jr)
+    S_blocks[torch.arange(N, device=Jr.device) * (N + 1)] = D[:, :, 1:]
+    for key_ij, key_ji, ia, ib in prob.pp_buckets:  # blocks of image pairs: - sum F_a E_b^T
         u, m = ia.shape
-        B = FT[ia].reshape(u, 3 * m, 6).transpose(1, 2) @ ET[ib].reshape(u, 3 * m, 6)
-        S_pp[bi_, :, bj_, :] = -B
-        S_pp[bj_, :, bi_, :] = -B.transpose(1, 2)
-    Fb = (F @ bp[prob.pt][..., None])[..., 0]  # (O, c)
-    rhs_pose = bpose - _zeros(N, 6, like=r).index_add_(0, prob.img, Fb[:, :6])
-    S = S_pp.reshape(6 * N, 6 * N)
-    rhs = rhs_pose.reshape(-1)
-    free = prob.pose_free.reshape(-1)
-    if k > 0:
-        # per (point, camera) sums of the intrinsic couplings: G_q (Q, k, 3)
-        G = _zeros(prob.Q, k, 3, like=r).index_add_(0, prob.q_of_obs, E[:, 6:])
-        q_pt = torch.zeros(prob.Q, dtype=torch.long, device=dev).index_put_((prob.q_of_obs,), prob.pt)
-        PI = _zeros(prob.pi_i.shape[0], 6, k, like=r)
-        PI.index_add_(0, prob.jtj_pi_key, H_o[:, :6, 6:c])
-        PI.index_add_(0, prob.oq_key, -torch.einsum("nij,nkj->nik", F_pose[prob.oq_o], G[prob.oq_q]))
-        S_pi = _zeros(N, 6, C, k, like=r)
-        S_pi[prob.pi_i, :, prob.pi_c, :] = PI
-        GH = G @ Hinv[q_pt]  # (Q, k, 3)
-        II = _zeros(prob.ii_a.shape[0], k, k, like=r).index_add_(
-            0, prob.qq_key, -torch.einsum("nij,nkj->nik", GH[prob.qq_a], G[prob.qq_b])
-        )
-        S_ii = _zeros(C, k, C, k, like=r)
-        S_ii[prob.ii_a, :, prob.ii_b, :] = II
-        arc = torch.arange(C, device=dev)
-        S_ii[arc, :, arc, :] = S_ii[arc, :, arc, :] + damp(Hii)
-        rhs_i = bi - _zeros(C, k, like=r).index_add_(0, prob.cam, Fb[:, 6:])
-        n_pose = 6 * N
-        S_pi = S_pi.reshape(n_pose, C * k)
-        S = torch.cat([torch.cat([S, S_pi], 1), torch.cat([S_pi.T, S_ii.reshape(C * k, C * k)], 1)], 0)
-        rhs = torch.cat([rhs, rhs_i.reshape(-1)])
-        free = torch.cat([free, prob.intr_free.reshape(-1)])
+        B = _take(F_pad, ia).reshape(u, 3 * m, c).transpose(1, 2) @ _take(E_pad, ib).reshape(u, 3 * m, c)
+        S_blocks.index_add_(0, key_ij, B, alpha=-1.0)
+        S_blocks.index_add_(0, key_ji, B.transpose(1, 2), alpha=-1.0)
+    S = S_blocks.reshape(N, N, c, c).permute(0, 2, 1, 3).reshape(N * c, N * c)
+    if prob.fold:
+        S = _zeros(n, N * c, like=Jr).index_add_(0, prob.vmap, S)
+        S = _zeros(n, n, like=Jr).index_add_(1, prob.vmap, S)
+        rhs = _zeros(n, like=Jr).index_add_(0, prob.vmap, rhs)
+    # LM damping on the diagonal: mu * clamp(diag(J^T W J), 1e-6, 1e32), as Ceres does
+    S = S + torch.diag(mu * diag_c.clamp(1e-6, 1e32))
 
     # held camera-side parameters: zero row and column, unit diagonal -> exactly zero step
-    fm = free.to(r.dtype)
     S = 0.5 * (S + S.T) * fm[:, None] * fm[None, :] + torch.diag(1.0 - fm)
     L, info = torch.linalg.cholesky_ex(S)
     dc = torch.cholesky_solve((rhs * fm)[:, None], L)[:, 0] * fm
     d_pose = dc[: 6 * N].reshape(N, 6)
     d_intr = dc[6 * N :].reshape(C, k)
-    # back-substitution: d_p = Hpp^-1 (b_p - E^T d_c)
-    dc_o = torch.cat([d_pose[prob.img], d_intr[prob.cam]], 1)  # (O, c)
-    Etd = (dc_o[:, None, :] @ E)[:, 0]  # (O, 3)
-    d_pt = (Hinv @ (bp - _zeros(P, 3, like=r).index_add_(0, prob.pt, Etd))[..., None])[..., 0]
+    # back-substitution: d_p = Hpp^-1 (b_p - E^T d_c), b_p = -g_p
+    dc_o = _take((dc[prob.vmap] if prob.fold else dc).reshape(N, c), prob.img)  # (O, c)
+    Etd = (Et * dc_o[:, None, :]).sum(-1)  # (O, 3)
+    d_pt = (Hinv @ (-gp - prob.by_point @ Etd)[..., None])[..., 0]
 
     # model decrease of the undamped quadratic: -(J d)^T W r - 0.5 (J d)^T W (J d)
-    Jd = (J @ torch.cat([dc_o, d_pt[prob.pt]], 1)[..., None])[..., 0]  # (O, 2)
+    Jd = (J_pt * _take(d_pt, prob.pt)[:, None, :]).sum(-1) + (J_c * dc_o[:, None, :]).sum(-1)  # (O, 2)
     model_decrease = -(Jd * Wr).sum() - 0.5 * (wr[:, None] * Jd * Jd).sum()
     ok = (info == 0) & torch.isfinite(dc).all() & torch.isfinite(d_pt).all()
     return d_pose, d_intr, d_pt, gmax, model_decrease, ok
@@ -575,9 +647,25 @@ def bundle_adjust(
         raise ValueError(f"points must be ({tracks.num_points}, 3) to match tracks, got {points.shape}")
     dtype = {"float64": torch.float64, "float32": torch.float32}[config.dtype]
     device = torch.device(config.device)
-    prob, active, images, cams = _build_problem(
-        poses, cameras, camera_of_image, tracks, config, device, dtype
-    )
+    with _threads(config.num_threads if device.type == "cpu" else 0):
+        return _bundle_adjust(poses, cameras, camera_of_image, points, tracks, config, dtype, device)
+
+
+@contextmanager
+def _threads(num: int):
+    """Run with ``num`` torch CPU threads (0: unchanged), restoring the previous count."""
+    before = torch.get_num_threads()
+    if num > 0 and num != before:
+        torch.set_num_threads(num)
+    try:
+        yield
+    finally:
+        if torch.get_num_threads() != before:
+            torch.set_num_threads(before)
+
+
+def _bundle_adjust(poses, cameras, camera_of_image, points, tracks, config, dtype, device) -> BAResult:
+    prob, obs, images, cams = _build_problem(poses, cameras, camera_of_image, tracks, config, device, dtype)
 
     def T(x):
         return torch.as_tensor(np.ascontiguousarray(x), dtype=dtype, device=device)
@@ -585,12 +673,12 @@ def bundle_adjust(
     R, t = T(poses.R[images]), T(poses.t[images])
     params, X = T(cameras.params[cams]), T(points)
     residuals = np.full((tracks.num_observations, 2), np.nan)
-    if active.sum() == 0:
+    if obs.shape[0] == 0:
         return BAResult(poses, cameras, np.array(points, np.float64), 0.0, 0.0, 0, residuals, True)
 
     check_every = config.check_every or (1 if device.type == "cpu" else 10)
-    r, J_pose, J_intr, J_pt = _residuals(prob, R, t, params, X, True)
-    cost, wr = _cost(prob, r, config)
+    Jr = _linearise(prob, R, t, params, X)
+    cost, wr = _cost(prob, Jr[:, :, 3], config)
     initial_cost = cost
     radius = torch.tensor(config.initial_trust_radius, dtype=dtype, device=device)
     factor = torch.tensor(2.0, dtype=dtype, device=device)
@@ -599,9 +687,7 @@ def bundle_adjust(
     iterations = torch.zeros((), dtype=torch.long, device=device)
     ftol, ptol = config.function_tolerance, config.parameter_tolerance
     for it in range(config.max_iterations):
-        d_pose, d_intr, d_pt, gmax, model_dec, ok = _solve_step(
-            prob, r, J_pose, J_intr, J_pt, wr, 1.0 / radius
-        )
+        d_pose, d_intr, d_pt, gmax, model_dec, ok = _solve_step(prob, Jr, wr, 1.0 / radius)
         grad_conv = gmax <= config.gradient_tolerance
         x_norm = torch.sqrt((t * t).sum() + (params * params).sum() + (X * X).sum() + 3.0 * prob.N)
         d_norm = torch.sqrt((d_pose * d_pose).sum() + (d_intr * d_intr).sum() + (d_pt * d_pt).sum())
@@ -624,13 +710,13 @@ def bundle_adjust(
         # re-linearise at the new point; on the CPU, where reading a flag costs nothing, skip it
         # after a rejected step (the state did not change)
         if it + 1 < config.max_iterations and (device.type != "cpu" or bool(accept)):
-            r, J_pose, J_intr, J_pt = _residuals(prob, R, t, params, X, True)
-            _, wr = _cost(prob, r, config)
+            Jr = _linearise(prob, R, t, params, X)
+            _, wr = _cost(prob, Jr[:, :, 3], config)
         if (it + 1) % check_every == 0 and bool(done):
             break
 
     r = _residuals(prob, R, t, params, X, jacobians=False)
-    residuals[active] = r.double().cpu().numpy()
+    residuals[obs] = r.double().cpu().numpy()
     R_out, t_out = np.array(poses.R, np.float64), np.array(poses.t, np.float64)
     R_out[images], t_out[images] = R.double().cpu().numpy(), t.double().cpu().numpy()
     cam_params = np.array(cameras.params, np.float64)

@@ -2,10 +2,13 @@
 
 Each round: bundle adjustment; drop observations whose reprojection error exceeds the round's
 threshold; drop points left with fewer than two observations or whose largest triangulation
-angle is too small (depth along the ray is then unconstrained); re-triangulate the remaining
-points linearly from their observations with the refined poses and intrinsics. A final bundle
-adjustment follows the last round. Every step returns new values (``Tracks.subset``); inputs
-are not modified.
+angle is too small (depth along the ray is then unconstrained); re-triangulate the points that
+lost observations linearly from the rest with the refined poses and intrinsics (the others are
+kept at their adjusted positions). A final bundle adjustment follows the last round. The
+adjustments before filtering only need to be close enough to classify outliers, so they run
+with a looser stopping rule; an adjustment is skipped (the previous result reused) when the
+filtering before it removed nothing and the previous adjustment converged. Every step returns
+new values (``Tracks.subset``); inputs are not modified.
 """
 
 from __future__ import annotations
@@ -38,6 +41,10 @@ class RefineConfig:
     """Re-triangulate kept points linearly (from the refined cameras) after each filtering step."""
     final_ba: bool = True
     """Run a last bundle adjustment after the last filtering round."""
+    filter_max_iterations: int = 20
+    """Iteration cap of the adjustments before filtering (at most ``ba.max_iterations``; 0: no extra cap)."""
+    filter_function_tolerance: float = 1e-4
+    """Relative cost-change stopping tolerance of the adjustments before filtering (at least ``ba``'s)."""
 
 
 @dataclass(frozen=True)
@@ -47,7 +54,8 @@ class RefineResult:
     points: (P, 3) float64, indexed by ``tracks.point_ids``; tracks: the kept observations;
     reprojection_error: (O,) pixels of each kept observation at the result (NaN in unregistered
     images); point_index: (P,) index of each kept point in the input points; rounds: the BA
-    result of every bundle adjustment run, in order.
+    result of every round and of the final adjustment, in order (a skipped adjustment repeats
+    the previous result object).
     """
 
     poses: Poses
@@ -107,26 +115,45 @@ def refine(
     config: RefineConfig = RefineConfig(),
 ) -> RefineResult:
     """Alternate bundle adjustment with outlier filtering and re-triangulation (see module doc).
+    ``rounds`` holds one result per round and one for the final adjustment (a skipped adjustment
+    repeats the previous result).
 
     points (P, 3) are indexed by ``tracks.point_ids``; returns new values.
     """
     point_index = np.arange(tracks.num_points)
     rounds: list[BAResult] = []
     registered = np.asarray(poses.registered, bool)
+    cap = config.ba.max_iterations
+    if config.filter_max_iterations > 0:
+        cap = min(cap, config.filter_max_iterations)
+    filter_ba = replace(
+        config.ba,
+        max_iterations=cap,
+        function_tolerance=max(config.ba.function_tolerance, config.filter_function_tolerance),
+    )
+    unchanged = False  # the filtering since the last adjustment removed nothing
     for threshold in config.max_error_px:
-        res = bundle_adjust(poses, cameras, camera_of_image, points, tracks, config.ba)
+        if unchanged and rounds[-1].converged:
+            res = rounds[-1]
+        else:
+            res = bundle_adjust(poses, cameras, camera_of_image, points, tracks, filter_ba)
         rounds.append(res)
         poses, cameras, points = res.poses, res.cameras, res.points
         err = np.linalg.norm(res.residuals, axis=1)
         keep = registered[tracks.image_ids] & (err <= threshold)
+        num_obs = tracks.num_observations
+        lost = np.bincount(tracks.point_ids[~keep], minlength=tracks.num_points) > 0
         tracks, old = tracks.subset_with_index(keep)
-        points, point_index = points[old], point_index[old]
+        points, point_index, lost = points[old], point_index[old], lost[old]
         angles = triangulation_angles_deg(points, poses, tracks)
         ok = angles >= config.min_triangulation_angle_deg
         tracks, old = tracks.subset_with_index(ok[tracks.point_ids])
-        points, point_index = points[old], point_index[old]
-        if config.retriangulate and tracks.num_points > 0:
-            points = triangulate_tracks(poses, cameras, camera_of_image, tracks)
+        points, point_index, lost = points[old], point_index[old], lost[old]
+        unchanged = tracks.num_observations == num_obs
+        if config.retriangulate and lost.any():
+            points = np.array(points)
+            sub, sub_old = tracks.subset_with_index(lost[tracks.point_ids])
+            points[sub_old] = triangulate_tracks(poses, cameras, camera_of_image, sub)
         log.info(
             "refine: round at %.2f px kept %d observations of %d points (cost %.4g -> %.4g)",
             threshold,
@@ -136,7 +163,10 @@ def refine(
             res.final_cost,
         )
     if config.final_ba or not rounds:
-        res = bundle_adjust(poses, cameras, camera_of_image, points, tracks, config.ba)
+        if unchanged and rounds[-1].converged and filter_ba == config.ba:
+            res = rounds[-1]  # nothing changed since an adjustment with the same options converged
+        else:
+            res = bundle_adjust(poses, cameras, camera_of_image, points, tracks, config.ba)
         rounds.append(res)
         poses, cameras, points = res.poses, res.cameras, res.points
         err = np.linalg.norm(res.residuals, axis=1)

@@ -192,6 +192,43 @@ def test_jacobians_match_autograd():
 
 
 @pytest.mark.parametrize("model", [CameraModel.SIMPLE_RADIAL, CameraModel.OPENCV])
+def test_fused_jacobians_match_projection_jacobians(model):
+    # the solver's fused (O, 2, c + 4) tensor against project_with_jacobians (checked by autograd
+    # above) mapped onto the free intrinsics, principal point included
+    sc = make_scene(4, 6, views_per_point=3, k1=-0.05, model=model, seed=3)
+    poses, cameras, X = perturb(sc)
+    cfg = BAConfig(refine_principal_point=True)
+    prob, obs, images, cams = _build_problem(
+        poses, cameras, sc.camera_of_image, sc.tracks, cfg, torch.device("cpu"), torch.float64
+    )
+    R, t, p = (torch.tensor(a) for a in (poses.R[images], poses.t[images], cameras.params[cams]))
+    Xt = torch.tensor(X)
+    Jr = _residuals(prob, R, t, p, Xt, jacobians=True)
+    uv, J_rot, J_t, J8, J_pt = project_with_jacobians(R[prob.img], t[prob.img], p[prob.cam], Xt[prob.pt])
+    k = prob.A.shape[0]
+    assert Jr.shape == (sc.tracks.num_observations, 2, 3 + 1 + 6 + k)
+    ref = torch.cat([J_pt, (uv - prob.uv)[..., None], J_rot, J_t, J8 @ prob.A.T], -1)
+    np.testing.assert_allclose(Jr.numpy(), ref.numpy(), rtol=1e-12, atol=1e-9)
+    # solver order is a permutation of the input observations
+    np.testing.assert_array_equal(np.sort(obs), np.arange(sc.tracks.num_observations))
+    np.testing.assert_array_equal(prob.pt.numpy(), sc.tracks.point_ids[obs])
+
+
+def test_thread_count_is_restored(scene):
+    poses, cameras, X = perturb(scene, seed=10)
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        one = bundle_adjust(poses, cameras, scene.camera_of_image, X, scene.tracks, BAConfig(num_threads=1))
+        assert torch.get_num_threads() == 2
+        kept = bundle_adjust(poses, cameras, scene.camera_of_image, X, scene.tracks, BAConfig(num_threads=0))
+        assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)
+    assert abs(one.final_cost / kept.final_cost - 1) < 1e-9
+
+
+@pytest.mark.parametrize("model", [CameraModel.SIMPLE_RADIAL, CameraModel.OPENCV])
 def test_schur_step_matches_dense_normal_equations(model):
     sc = make_scene(5, 8, views_per_point=4, k1=-0.05, model=model, seed=2)
     poses, cameras, X = perturb(sc)
@@ -202,10 +239,13 @@ def test_schur_step_matches_dense_normal_equations(model):
     dev, dt = torch.device("cpu"), torch.float64
     prob, _, images, cams = _build_problem(poses, cameras, cam_of_image, sc.tracks, cfg, dev, dt)
     args = [torch.tensor(a) for a in (poses.R[images], poses.t[images], cameras.params[cams], X)]
-    r, J_pose, J_intr, J_pt = _residuals(prob, *args, jacobians=True)
+    Jr = _residuals(prob, *args, jacobians=True)  # (O, 2, [point 3, residual, pose 6, intrinsics k])
+    k = prob.A.shape[0]
+    r, J_pt, J_pose, J_intr = Jr[:, :, 3], Jr[:, :, :3], Jr[:, :, 4:10], Jr[:, :, 10 : 10 + k]
+    np.testing.assert_allclose(r.numpy(), _residuals(prob, *args, jacobians=False).numpy(), atol=1e-12)
     _, wr = _cost(prob, r, cfg)
     mu = torch.tensor(1e-3, dtype=dt)
-    d_pose, d_intr, d_pt, gmax, model_dec, ok = _solve_step(prob, r, J_pose, J_intr, J_pt, wr, mu)
+    d_pose, d_intr, d_pt, gmax, model_dec, ok = _solve_step(prob, Jr, wr, mu)
     assert bool(ok)
 
     # plain reference: the full dense Jacobian and damped normal equations

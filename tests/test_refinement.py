@@ -80,3 +80,23 @@ def test_refine_drops_points_with_small_triangulation_angle():
     res = refine(sc.poses, sc.cameras, sc.camera_of_image, points, tracks, RefineConfig(max_error_px=(4.0,)))
     assert tr.num_points not in res.point_index
     assert res.tracks.num_points == tr.num_points
+
+
+def test_refine_reuses_adjustment_when_nothing_is_filtered():
+    # clean observations: no round removes anything, so the second filtering round reuses the
+    # first adjustment, and the final one (tighter tolerance) starts at it
+    sc = make_scene(8, 30, noise_px=0.3, seed=25)
+    poses, cameras, X = perturb(sc, seed=26)
+    cfg = RefineConfig(max_error_px=(4.0, 2.0))
+    res = refine(poses, cameras, sc.camera_of_image, X, sc.tracks, cfg)
+    assert res.tracks.num_observations == sc.tracks.num_observations
+    assert len(res.rounds) == 3
+    assert res.rounds[1] is res.rounds[0] and res.rounds[0].converged
+    assert res.rounds[0].iterations <= cfg.filter_max_iterations
+    assert res.rounds[2] is not res.rounds[1]
+    assert res.rounds[2].initial_cost == res.rounds[0].final_cost  # nothing re-triangulated
+    assert res.rounds[2].final_cost <= res.rounds[2].initial_cost
+    # the same optimum as one full adjustment from the start
+    full = refine(poses, cameras, sc.camera_of_image, X, sc.tracks, RefineConfig(max_error_px=()))
+    assert abs(res.rounds[-1].final_cost / full.rounds[-1].final_cost - 1) < 1e-6
+    np.testing.assert_allclose(res.points, full.points, atol=1e-5 * sc.extent)
