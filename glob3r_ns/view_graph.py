@@ -2,8 +2,12 @@
 
 Edges come from the frontend's ``PairMatches`` (keyframe i -> frame j, relative pose
 ``cam_j_from_cam_i``); their weight is the number of tracks the two images share (paper,
-sec. "Global initialisation"). Only the largest connected component is kept. The initial
-rotations chain relative rotations along the maximum spanning tree over those weights.
+sec. "Global initialisation"). Optionally, edges whose relative rotation contradicts most of
+the triangles it closes are dropped first (``rotation_cycle_filter``: a symmetric structure
+matched the wrong way round, e.g. a ~180 deg flip, breaks every loop it is part of, while a
+correct edge closes its loops R_kj R_ji ~ R_ki within a few degrees). Only the largest
+connected component is kept. The initial rotations chain relative rotations along the maximum
+spanning tree over those weights.
 
 Conventions: poses are ``cam_from_world`` (see ``types``); an edge (i < j) stores
 ``R_ji, t_ji`` with ``x_j = R_ji x_i + t_ji``, so absolute rotations satisfy ``R_j = R_ji R_i``.
@@ -23,6 +27,7 @@ __all__ = [
     "build_view_graph",
     "initial_rotations",
     "maximum_spanning_tree",
+    "rotation_cycle_filter",
     "shared_track_counts",
     "spanning_tree_root",
 ]
@@ -55,8 +60,94 @@ def _oriented(m: PairMatches) -> tuple[int, int, np.ndarray, np.ndarray]:
     return m.j, m.i, R.T.copy(), -R.T @ t
 
 
+def _angle_deg(R: np.ndarray) -> np.ndarray:
+    """Rotation angles in degrees of (..., 3, 3) rotation matrices (from the trace)."""
+    c = (np.trace(R, axis1=-2, axis2=-1) - 1.0) / 2.0
+    return np.degrees(np.arccos(np.clip(c, -1.0, 1.0)))
+
+
+def rotation_cycle_filter(
+    rotations: dict[tuple[int, int], np.ndarray],
+    max_cycle_error_deg: float = 5.0,
+    max_bad_fraction: float = 0.5,
+    keep_connected: bool = True,
+) -> set[tuple[int, int]]:
+    """Edges to drop because their rotation breaks most of the triangles they close.
+
+    rotations: (a, b) with a < b -> (3, 3) ``R_ba`` (cam_b_from_cam_a).
+    A triangle a < b < c is consistent when the angle of ``R_cb R_ba R_ca^T`` is at most
+    ``max_cycle_error_deg``. Greedy: while some edge has more than ``max_bad_fraction`` of its
+    triangles inconsistent, the worst one (highest bad fraction, then most bad triangles) is
+    dropped and the triangles are counted again without it, since one wrong edge also spoils its
+    neighbours' triangles; an edge left with no triangle that way is then judged on all of its
+    original triangles. Edges on no triangle are never dropped (nothing to check them against),
+    and with ``keep_connected`` neither is an edge whose removal would disconnect its two images
+    (a doubtful connection is left to robust rotation averaging rather than losing the images).
+    Returns the dropped (a, b) keys.
+    """
+    keys = sorted(rotations)
+    index = {k: e for e, k in enumerate(keys)}
+    adj: dict[int, set[int]] = {}
+    for a, b in keys:
+        adj.setdefault(a, set()).add(b)
+        adj.setdefault(b, set()).add(a)
+    tri = [(index[(a, b)], index[(b, c)], index[(a, c)]) for a, b in keys for c in adj[a] & adj[b] if c > b]
+    if not tri:
+        return set()
+    t = np.asarray(tri, dtype=np.int64)  # (T, 3) edge ids: ab, bc, ac
+    R = np.stack([np.asarray(rotations[k], dtype=np.float64) for k in keys])
+    bad = _angle_deg(R[t[:, 1]] @ R[t[:, 0]] @ np.transpose(R[t[:, 2]], (0, 2, 1))) > max_cycle_error_deg
+    alive_tri = np.ones(t.shape[0], dtype=bool)
+    dropped: set[tuple[int, int]] = set()
+    protected = np.zeros(len(keys), dtype=bool)
+
+    def splits(e: int) -> bool:
+        """Whether removing edge e (besides the dropped ones) disconnects its two images."""
+        a, b = keys[e]
+        seen, stack = {a}, [a]
+        while stack:
+            x = stack.pop()
+            for y in adj[x]:
+                if (
+                    y not in seen
+                    and (min(x, y), max(x, y)) not in dropped
+                    and (min(x, y), max(x, y)) != keys[e]
+                ):
+                    if y == b:
+                        return False
+                    seen.add(y)
+                    stack.append(y)
+        return True
+
+    for _ in range(2 * len(keys)):
+        n = np.bincount(t[alive_tri].ravel(), minlength=len(keys)).astype(np.float64)
+        nb = np.bincount(t[alive_tri & bad].ravel(), minlength=len(keys)).astype(np.float64)
+        frac = np.where((n > 0) & ~protected, nb / np.maximum(n, 1.0), 0.0)
+        if not np.any(frac > max_bad_fraction):
+            break
+        worst = int(np.lexsort((-nb, -frac))[0])
+        if keep_connected and splits(worst):
+            protected[worst] = True
+            continue
+        dropped.add(keys[worst])
+        alive_tri &= ~np.any(t == worst, axis=1)
+    # An edge whose triangles all went with dropped edges is judged on all its original triangles
+    # (otherwise a wrong edge whose wrong neighbours were dropped first would escape unchecked).
+    n_all = np.bincount(t.ravel(), minlength=len(keys))
+    nb_all = np.bincount(t[bad].ravel(), minlength=len(keys))
+    n_alive = np.bincount(t[alive_tri].ravel(), minlength=len(keys))
+    for e in np.flatnonzero((n_all > 0) & (n_alive == 0) & (nb_all > max_bad_fraction * n_all)):
+        if not (keep_connected and splits(int(e))):
+            dropped.add(keys[int(e)])
+    return dropped
+
+
 def build_view_graph(
-    matches: list[PairMatches], tracks: Tracks, num_images: int, min_shared_tracks: int = 1
+    matches: list[PairMatches],
+    tracks: Tracks,
+    num_images: int,
+    min_shared_tracks: int = 1,
+    max_cycle_error_deg: float | None = None,
 ) -> ViewGraph:
     """One edge per unordered image pair, weighted by shared tracks, largest component only.
 
@@ -65,6 +156,10 @@ def build_view_graph(
     tracks: observations used to count the tracks shared by each pair (edge weight).
     num_images: N, the number of nodes.
     min_shared_tracks: pairs sharing fewer tracks are not edges.
+    max_cycle_error_deg: triangle closure threshold of ``rotation_cycle_filter`` (None, the
+        default: no filter; on a sequence with a few noisy keyframe pairs the filter also drops
+        correct edges and measurably hurts the result, so it is opt-in here and applied by the
+        classical frontend to exhaustive windows, where flips are the failure it targets).
 
     Returns a ``ViewGraph`` whose ``component`` (N,) marks the largest connected component (most
     images; ties: most total weight) and whose ``dropped_components`` lists every other component
@@ -81,6 +176,10 @@ def build_view_graph(
         a, b, R, t = _oriented(m)
         if (a, b) not in best or m.num_inliers > best[(a, b)][0]:
             best[(a, b)] = (int(m.num_inliers), R, t)
+
+    if max_cycle_error_deg is not None:
+        drop = rotation_cycle_filter({k: v[1] for k, v in best.items()}, max_cycle_error_deg)
+        best = {k: v for k, v in best.items() if k not in drop}
 
     counts = shared_track_counts(tracks, num_images)
     edges: list[ViewGraphEdge] = []

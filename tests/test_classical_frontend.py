@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from glob3r_ns.frontends.base import Frontend
-from glob3r_ns.frontends.classical import ClassicalFrontend, ClassicalFrontendConfig
+from glob3r_ns.frontends.classical import ClassicalFrontend, ClassicalFrontendConfig, _textured_box
 from glob3r_ns.geometry import angle_between_deg, rotation_angle_deg, so3_exp
 from glob3r_ns.types import Cameras, ImageSet, Window
 
@@ -145,3 +145,92 @@ def test_pure_rotation_is_flagged():
     m = pred.matches[0]
     assert np.all(m.t_ji == 0.0)
     assert float(rotation_angle_deg(m.R_ji.T @ R)) < 0.2
+
+
+def test_textured_box_crops_a_uniform_background():
+    grey = np.full((300, 400), 255, np.uint8)
+    grey[100:150, 200:260] = cv2.cvtColor(_textured(np.random.default_rng(1), 50, 60), cv2.COLOR_RGB2GRAY)
+    # a level change is marked on the pixel after it: the box reaches one pixel past the patch
+    assert _textured_box(grey, margin=16) == (200 - 16, 100 - 16, 261 + 16, 151 + 16)
+    assert _textured_box(np.zeros((30, 40), np.uint8)) == (0, 0, 40, 30)  # uniform: whole image
+
+
+def test_keypoints_are_in_working_resolution_pixels():
+    """SIFT on a downscaled (and cropped) copy: keypoints come back in the input's +0.5 pixels.
+
+    The same picture at 2x size, SIFT'd at the small size, must give twice the coordinates."""
+    small = _textured(np.random.default_rng(2), 240, 320)
+    canvas = np.full((300, 400, 3), 255, np.uint8)
+    canvas[40:280, 50:370] = small  # uniform margin: exercises the crop too
+    big = cv2.resize(canvas, (800, 600), interpolation=cv2.INTER_NEAREST)
+    cfg = ClassicalFrontendConfig(max_features=500, sift_max_side=400)
+    images = _image_set(Path("."), [canvas, big], ["a.png", "b.png"], False)
+    fe = ClassicalFrontend(cfg)
+    a, b = fe.features(images, 0).uv, fe.features(images, 1).uv
+    assert a.shape[0] > 200
+    # nearest keypoint of the big image for each small-image keypoint, in big pixels
+    d = np.linalg.norm((2.0 * a)[:, None] - b[None], axis=2).min(1)
+    assert np.median(d) < 0.2, np.median(d)
+
+
+def _strip_set(n: int, step: int) -> ImageSet:
+    """n crops of one wide textured picture, each shifted by ``step`` pixels: neighbours overlap."""
+    wide = _textured(np.random.default_rng(3), 240, 320 + step * (n - 1))
+    crops = [np.ascontiguousarray(wide[:, k * step : k * step + 320]) for k in range(n)]
+    return _image_set(Path("."), crops, [f"{k}.png" for k in range(n)], False)
+
+
+def test_exhaustive_candidates_are_nearest_neighbours_and_connected():
+    images = _strip_set(7, 90)  # 320 px crops 90 px apart: k and k + 4 do not overlap
+    fe = ClassicalFrontend(
+        ClassicalFrontendConfig(max_features=600, screen_features=200, exhaustive_neighbours=2)
+    )
+    pairs = fe.candidate_pairs(images, tuple(range(7)))
+    assert {(k, k + 1) for k in range(6)} <= set(pairs)  # chain neighbours always selected
+    assert len(pairs) < 21 and all(b - a <= 2 for a, b in pairs)
+    pred = fe.predict(images, Window(0, tuple(range(7))), ())
+    matched = {(m.i, m.j) for m in pred.matches}
+    # frames 0 and 6 have only two candidates, fewer than min_verified_partners (3): they try
+    # their next partners; crops 3 apart still overlap by 50 px, 4 apart not at all
+    assert all(b - a <= 3 for a, b in matched) and matched - set(pairs)
+    assert {(k, k + 1) for k in range(6)} <= {(m.i, m.j) for m in pred.matches}
+    # pairs that cannot be screened (fewer features than screen_features) all stay candidates
+    unscreened = ClassicalFrontendConfig(max_features=600, screen_features=5000, exhaustive_neighbours=2)
+    assert len(ClassicalFrontend(unscreened).candidate_pairs(images, tuple(range(7)))) == 21
+    # with selection off every pair is a candidate
+    every = ClassicalFrontend(ClassicalFrontendConfig(exhaustive_neighbours=0))
+    assert len(every.candidate_pairs(images, tuple(range(7)))) == 21
+
+
+@pytest.mark.slow
+@pytest.mark.realdata
+def test_lego_exhaustive_window_is_connected_and_mostly_right():
+    """The symmetric, unordered lego orbit: one exhaustive window must connect all 40 images, with
+    few wrong (flipped) pairs left after verification and the triangle check."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    from glob3r_ns.evaluation.ground_truth import load_ground_truth
+    from glob3r_ns.image_io import load_image_set
+
+    root = DATA / "nerf_synthetic_lego"
+    if not (root / "transforms.json").exists():
+        pytest.skip(f"real data not found at {root}")
+    images = load_image_set(root / "train", 1024, False, None)
+    gt = load_ground_truth(root / "transforms.json")
+    index = {name: k for k, name in enumerate(gt.names)}
+    g = [index[Path(name).name] for name in images.names]
+    n = len(images)
+    pred = ClassicalFrontend().predict(images, Window(0, tuple(range(n))), ())
+    errs = np.array(
+        [
+            float(rotation_angle_deg(m.R_ji @ (gt.poses.R[g[m.j]] @ gt.poses.R[g[m.i]].T).T))
+            for m in pred.matches
+        ]
+    )
+    ii, jj = [m.i for m in pred.matches], [m.j for m in pred.matches]
+    graph = coo_matrix((np.ones(len(ii)), (ii, jj)), shape=(n, n))
+    assert connected_components(graph, directed=False)[0] == 1
+    assert len(pred.matches) >= 60
+    # the focal is a prior here (orbits do not fix it), so correct pairs are off by a few degrees
+    assert np.mean(errs > 30.0) < 0.1, np.sort(errs)[-10:]

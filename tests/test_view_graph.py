@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import scipy.sparse as sp
@@ -13,6 +15,7 @@ from glob3r_ns.view_graph import (
     build_view_graph,
     initial_rotations,
     maximum_spanning_tree,
+    rotation_cycle_filter,
     shared_track_counts,
     spanning_tree_root,
 )
@@ -167,3 +170,53 @@ def test_initial_rotations_identity_outside_component():
     np.testing.assert_allclose(R0[3:], np.tile(np.eye(3), (2, 1, 1)))
     root = spanning_tree_root(graph)
     np.testing.assert_allclose(R0[:3], R[:3] @ R[root].T[None], atol=1e-10)
+
+
+def _flip(R: np.ndarray) -> np.ndarray:
+    """R followed by a 180 deg turn about the camera's y axis (a symmetric-structure mistake)."""
+    return so3_exp(np.array([0.0, np.pi, 0.0])) @ R
+
+
+def test_cycle_filter_drops_flipped_edges_and_keeps_the_rest():
+    R, t = _poses(8, seed=3)
+    rng = np.random.default_rng(1)
+    rotations = {}
+    for a in range(8):
+        for b in range(a + 1, 8):
+            noise = so3_exp(rng.normal(size=3) * np.radians(0.5))  # ~1 deg: consistent
+            rotations[(a, b)] = noise @ relative_pose(R[a], t[a], R[b], t[b])[0]
+    wrong = {(0, 3), (2, 5), (4, 7)}
+    for k in wrong:
+        rotations[k] = _flip(rotations[k])
+    assert rotation_cycle_filter(rotations, max_cycle_error_deg=10.0) == wrong
+
+
+def test_cycle_filter_leaves_edges_on_no_triangle():
+    R, t = _poses(4, seed=4)
+    chain = {(k, k + 1): _flip(relative_pose(R[k], t[k], R[k + 1], t[k + 1])[0]) for k in range(3)}
+    assert rotation_cycle_filter(chain) == set()
+
+
+def test_build_view_graph_removes_a_flipped_pair():
+    R, t = _poses(5, seed=5)
+    matches = [_match(a, b, R, t) for a in range(5) for b in range(a + 1, 5)]
+    bad = _match(1, 3, R, t)
+    matches[[(m.i, m.j) for m in matches].index((1, 3))] = replace(bad, R_ji=_flip(bad.R_ji))
+    tracks = _tracks_for_pairs({(a, b): 5 for a in range(5) for b in range(a + 1, 5)})
+    pairs = {(e.i, e.j) for e in build_view_graph(matches, tracks, 5, max_cycle_error_deg=10.0).edges}
+    assert (1, 3) not in pairs and len(pairs) == 9
+    unfiltered = build_view_graph(matches, tracks, 5)  # the filter is opt-in
+    assert (1, 3) in {(e.i, e.j) for e in unfiltered.edges}
+
+
+def test_cycle_filter_keeps_a_bridge_even_when_its_triangles_fail():
+    """One triangle with a flipped edge plus a pendant edge (2, 3): all three triangle edges fail
+    their only triangle; once one is dropped the other two are bridges and stay (keep_connected);
+    without keep_connected all three go. The pendant edge is on no triangle and always stays."""
+    R, t = _poses(4, seed=6)
+    rel = {(a, b): relative_pose(R[a], t[a], R[b], t[b])[0] for a in range(4) for b in range(a + 1, 4)}
+    rotations = {k: rel[k] for k in [(0, 1), (0, 2), (1, 2), (2, 3)]}
+    rotations[(0, 1)] = _flip(rotations[(0, 1)])
+    dropped = rotation_cycle_filter(rotations, 10.0)
+    assert len(dropped) == 1 and dropped <= {(0, 1), (0, 2), (1, 2)}
+    assert len(rotation_cycle_filter(rotations, 10.0, keep_connected=False)) == 3

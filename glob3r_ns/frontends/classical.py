@@ -1,7 +1,7 @@
 """Classical frontend: SIFT features, mutual-NN + ratio matching, RANSAC two-view geometry.
 
 Per image (cached for the whole run, so keypoint ids are stable across windows): OpenCV SIFT
-keypoints and RootSIFT descriptors. Keypoint id = index into that image's feature list.
+keypoints (in working-resolution pixels) and RootSIFT descriptors. Keypoint id = index into that image's feature list.
 Pixel coordinates: OpenCV puts the top-left pixel centre at (0, 0); we add 0.5 at extraction so
 everything downstream uses the COLMAP convention (top-left pixel centre at (0.5, 0.5)).
 
@@ -26,8 +26,18 @@ Pairing: in a keyframe window every keyframe is matched to every other frame of 
 keyframes follow ``windows.select_keyframes`` with this frontend's coverage: the fraction of the
 frame's feature-holding grid cells (``coverage_grid`` x ``coverage_grid``) that contain a verified
 match into the keyframes chosen so far (a spatial version of "fraction of the frame's features
-matched", independent of the number of features). In an exhaustive window all pairs are matched
-and every frame is a keyframe.
+matched", independent of the number of features). In an exhaustive window every frame is a
+keyframe and every pair is *screened*: mutual-NN + ratio matches among the ``screen_features``
+strongest features. Only each frame's ``exhaustive_neighbours`` best-screening partners, plus a
+maximum spanning tree over the screening counts, are matched in full and verified; a frame left
+with fewer than ``min_verified_partners`` verified pairs tries its next best partners. Finally
+the pairs whose rotation breaks most of the triangles they close are dropped
+(``view_graph.rotation_cycle_filter``, never disconnecting the window): on symmetric objects a
+pair can verify with its epipolar geometry fitted to the mirrored structure (~180 deg flips).
+
+Speed: SIFT runs on a grey copy of at most ``sift_max_side`` pixels per side, cropped to the box
+of non-uniform pixels (a rendered object on a plain background costs only its own area); the
+homography is fitted only for low-parallax pairs.
 """
 
 from __future__ import annotations
@@ -43,7 +53,7 @@ import torch
 from glob3r_ns.calibration import estimate_shared_focal
 from glob3r_ns.geometry import project_to_so3
 from glob3r_ns.types import FramePrior, ImageSet, PairMatches, Window, WindowPrediction
-from glob3r_ns.view_graph import maximum_spanning_tree, rotation_cycle_filter
+from glob3r_ns.view_graph import rotation_cycle_filter
 from glob3r_ns.windows import select_keyframes
 
 __all__ = ["ClassicalFrontend", "ClassicalFrontendConfig", "Features", "PairGeometry"]
@@ -55,9 +65,9 @@ logger = logging.getLogger(__name__)
 class ClassicalFrontendConfig:
     """Settings of the classical (SIFT + RANSAC) frontend."""
 
-    max_features: int = 3000
+    max_features: int = 2000
     """Most SIFT keypoints per image (strongest kept)."""
-    sift_max_side: int | None = 640
+    sift_max_side: int | None = 512
     """SIFT runs on a grey copy whose longer side is at most this (area-downscaled; None: the
     working resolution). Keypoints are scaled back to working-resolution pixels. SIFT's cost grows
     with the pixel count (OpenCV doubles the image for its first octave), so this bounds the
@@ -75,11 +85,15 @@ class ClassicalFrontendConfig:
     pair when fewer than ``screen_min_matches`` survive (0 disables screening)."""
     screen_min_matches: int = 10
     """Fewest screening matches for a pair to be matched in full."""
-    exhaustive_neighbours: int = 10
+    exhaustive_neighbours: int = 8
     """Exhaustive windows: each image is matched in full only with the images it shares the most
     screening matches with (this many), plus the edges of a maximum spanning tree over the
     screening counts so the candidate graph stays connected (0: match every pair in full)."""
-    max_cycle_error_deg: float | None = 5.0
+    min_verified_partners: int = 3
+    """Exhaustive windows: a frame with fewer verified pairs than this among its candidates is
+    matched with up to ``exhaustive_neighbours`` further partners (next best screening counts)
+    until it has this many (0: never)."""
+    max_cycle_error_deg: float | None = 10.0
     """Exhaustive windows: drop pairs whose relative rotation breaks most of the triangles it
     closes by more than this (``view_graph.rotation_cycle_filter``; rejects symmetric flips
     before they reach the tracks). None disables the check."""
@@ -89,9 +103,9 @@ class ClassicalFrontendConfig:
     """RANSAC confidence."""
     ransac_max_iters: int = 2000
     """RANSAC iteration cap."""
-    min_inliers: int = 30
+    min_inliers: int = 20
     """Fewest verified inliers to keep a pair."""
-    min_inlier_ratio: float = 0.35
+    min_inlier_ratio: float = 0.25
     """Fewest inliers as a fraction of the putative matches to keep a pair (rejects pairs whose
     epipolar geometry is fitted to a minority, e.g. symmetric structures)."""
     min_parallax_deg: float = 1.0
@@ -134,8 +148,7 @@ class PairGeometry:
     """Verified two-view result for images (i, j), i < j, before the pose is decided.
 
     idx_i, idx_j: (M,) int64 inlier keypoint ids; confidence: (M,) float64;
-    F: (3, 3) with uv_j^T F uv_i = 0; H: (3, 3) homography fitted to the inliers (or None);
-    num_putative: matches before verification.
+    F: (3, 3) with uv_j^T F uv_i = 0; num_putative: matches before verification.
     """
 
     i: int
@@ -144,7 +157,6 @@ class PairGeometry:
     idx_j: np.ndarray
     confidence: np.ndarray
     F: np.ndarray
-    H: np.ndarray | None
     num_putative: int
 
 
@@ -153,6 +165,23 @@ def _rootsift(desc: np.ndarray) -> np.ndarray:
     d /= np.maximum(d.sum(1, keepdims=True), 1e-12)
     d = np.sqrt(d)
     return d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
+
+
+def _textured_box(grey: np.ndarray, margin: int = 16) -> tuple[int, int, int, int]:
+    """(x0, y0, x1, y1) box around every pixel whose grey level differs from a neighbour's, plus
+    ``margin``: SIFT finds nothing in a uniform background (e.g. a rendered object on white), so
+    only the box is searched. The whole image when it is textured to the borders or uniform."""
+    g = grey.astype(np.int16)
+    edge = np.zeros(g.shape, dtype=bool)
+    edge[:, 1:] |= np.abs(np.diff(g, axis=1)) > 2
+    edge[1:, :] |= np.abs(np.diff(g, axis=0)) > 2
+    rows, cols = np.flatnonzero(edge.any(1)), np.flatnonzero(edge.any(0))
+    h, w = g.shape
+    if rows.size == 0:
+        return 0, 0, w, h
+    x0, x1 = max(int(cols[0]) - margin, 0), min(int(cols[-1]) + 1 + margin, w)
+    y0, y1 = max(int(rows[0]) - margin, 0), min(int(rows[-1]) + 1 + margin, h)
+    return x0, y0, x1, y1
 
 
 def _homogeneous(uv: np.ndarray) -> np.ndarray:
@@ -168,6 +197,7 @@ class ClassicalFrontend:
         self.config = config or ClassicalFrontendConfig()
         self._features: dict[int, Features] = {}
         self._pairs: dict[tuple[int, int], PairGeometry | None] = {}
+        self._screen: dict[tuple[int, int], int] = {}
         self._sift = cv2.SIFT_create(
             nfeatures=self.config.max_features, contrastThreshold=self.config.contrast_threshold
         )
@@ -179,22 +209,21 @@ class ClassicalFrontend:
             grey = cv2.cvtColor(images.images[i], cv2.COLOR_RGB2GRAY)
             h, w = grey.shape
             side = self.config.sift_max_side
-            scale = 1.0
             if side is not None and max(h, w) > side:
                 scale = side / max(h, w)
-                grey = cv2.resize(
-                    grey, (round(w * scale), round(h * scale)), interpolation=cv2.INTER_AREA
-                )
+                grey = cv2.resize(grey, (round(w * scale), round(h * scale)), interpolation=cv2.INTER_AREA)
             # per-axis factor from the SIFT copy back to working-resolution pixels
             back = np.array([w / grey.shape[1], h / grey.shape[0]])
-            kps, desc = self._sift.detectAndCompute(grey, None)
+            x0, y0, x1, y1 = _textured_box(grey)
+            kps, desc = self._sift.detectAndCompute(np.ascontiguousarray(grey[y0:y1, x0:x1]), None)
             if desc is None or len(kps) == 0:
                 uv, d = np.zeros((0, 2)), np.zeros((0, 128), np.float32)
             else:
                 order = np.argsort([-k.response for k in kps], kind="stable")  # strongest first
                 # OpenCV -> +0.5 centres, then scaled: in the +0.5 convention pixel edges sit at
                 # integers, so scaling the image scales coordinates by the same factor.
-                uv = (np.array([kps[k].pt for k in order], dtype=np.float64) + 0.5) * back
+                pts = np.array([kps[k].pt for k in order], dtype=np.float64) + (x0, y0)
+                uv = (pts + 0.5) * back
                 d = _rootsift(desc[order])
             self._features[i] = Features(uv, torch.from_numpy(d).to(self.config.device))
         return self._features[i]
@@ -236,11 +265,23 @@ class ClassicalFrontend:
         conf = 1.0 - ratio[ids_i] ** 2
         return ids_i.cpu().numpy(), nn[ids_i].cpu().numpy(), conf.double().cpu().numpy()
 
+    def screen_count(self, images: ImageSet, i: int, j: int) -> int | None:
+        """Mutual-NN + ratio matches among the ``screen_features`` strongest features of i and j
+        (cached); None when screening is off or an image has too few features to screen."""
+        cfg = self.config
+        key = (min(i, j), max(i, j))
+        if key not in self._screen:
+            fi, fj = self.features(images, key[0]), self.features(images, key[1])
+            if cfg.screen_features <= 0 or min(fi.desc.shape[0], fj.desc.shape[0]) <= cfg.screen_features:
+                return None
+            self._screen[key] = int(self._putative(fi, fj, cfg.screen_features)[0].shape[0])
+        return self._screen[key]
+
     def _verify(self, images: ImageSet, i: int, j: int) -> PairGeometry | None:
         cfg = self.config
         fi, fj = self.features(images, i), self.features(images, j)
-        screen = cfg.screen_features > 0 and min(fi.desc.shape[0], fj.desc.shape[0]) > cfg.screen_features
-        if screen and self._putative(fi, fj, cfg.screen_features)[0].shape[0] < cfg.screen_min_matches:
+        screened = self.screen_count(images, i, j)
+        if screened is not None and screened < cfg.screen_min_matches:
             return None
         ids_i, ids_j, conf = self._putative(fi, fj)
         m = ids_i.shape[0]
@@ -283,8 +324,7 @@ class ClassicalFrontend:
             if n < cfg.min_inliers or n < cfg.min_inlier_ratio * m:
                 return None
             F = np.linalg.inv(Kj).T @ E @ np.linalg.inv(Ki)
-        H, _ = cv2.findHomography(uv_i[inl], uv_j[inl], cv2.RANSAC, 2.0 * cfg.ransac_threshold_px)
-        return PairGeometry(i, j, ids_i[inl], ids_j[inl], conf[inl], F / np.linalg.norm(F), H, m)
+        return PairGeometry(i, j, ids_i[inl], ids_j[inl], conf[inl], F / np.linalg.norm(F), m)
 
     def pair(self, images: ImageSet, i: int, j: int) -> PairGeometry | None:
         """Verified geometry of the unordered pair (i, j), stored with i < j; None if rejected."""
@@ -346,10 +386,13 @@ class ClassicalFrontend:
         ri /= np.linalg.norm(ri, axis=1, keepdims=True)
         rj /= np.linalg.norm(rj, axis=1, keepdims=True)
         parallax = np.degrees(np.arccos(np.clip(np.sum((ri @ R.T) * rj, 1), -1.0, 1.0)))
-        if np.median(parallax) < cfg.min_parallax_deg and g.H is not None:
-            R = project_to_so3(np.linalg.inv(Kj) @ g.H @ Ki)
-            if np.linalg.det(np.linalg.inv(Kj) @ g.H @ Ki) < 0:
-                R = project_to_so3(-np.linalg.inv(Kj) @ g.H @ Ki)
+        H = None
+        if np.median(parallax) < cfg.min_parallax_deg:
+            # only low-parallax pairs need the homography (fitted to the verified inliers)
+            H, _ = cv2.findHomography(uv_i, uv_j, cv2.RANSAC, 2.0 * cfg.ransac_threshold_px)
+        if H is not None:
+            M = np.linalg.inv(Kj) @ H @ Ki
+            R = project_to_so3(M if np.linalg.det(M) > 0 else -M)
             t = np.zeros(3)  # direction unknown: low parallax / pure rotation
             keep = np.ones(g.idx_i.shape[0], dtype=bool)
         else:
@@ -390,6 +433,85 @@ class ClassicalFrontend:
             F=None if m.F is None else m.F.T,
         )
 
+    # ---- exhaustive pair selection ----------------------------------------------------------
+    def candidate_pairs(self, images: ImageSet, frames: tuple[int, ...]) -> list[tuple[int, int]]:
+        """Pairs (a < b) of ``frames`` to match in full in an exhaustive window.
+
+        Every pair when ``exhaustive_neighbours`` is 0 or covers all other frames. Otherwise every
+        pair that cannot be screened, and by screening match count (``screen_count``): each frame's
+        ``exhaustive_neighbours`` best partners with at least ``screen_min_matches``, plus a maximum
+        spanning tree over the counts (so one candidate graph spans the window where screening can
+        connect it). Sorted.
+        """
+        cfg = self.config
+        frames = tuple(sorted(frames))
+        every = [(a, b) for n, a in enumerate(frames) for b in frames[n + 1 :]]
+        k = cfg.exhaustive_neighbours
+        if k <= 0 or len(frames) - 1 <= k:
+            return every
+        screened = {p: self.screen_count(images, *p) for p in every}
+        # a pair that cannot be screened (an image with few features: cheap to match) stays in
+        chosen: set[tuple[int, int]] = {p for p, c in screened.items() if c is None}
+        counts = {p: (0 if c is None else c) for p, c in screened.items()}
+        for f in frames:
+            mine = [(counts[(min(f, g), max(f, g))], -g, g) for g in frames if g != f]
+            for c, _, g in sorted(mine, reverse=True)[:k]:
+                if c >= cfg.screen_min_matches:
+                    chosen.add((min(f, g), max(f, g)))
+        parent = {f: f for f in frames}
+
+        def find(x: int) -> int:
+            while parent[x] != x:
+                parent[x] = parent[parent[x]]
+                x = parent[x]
+            return x
+
+        for a, b in sorted(every, key=lambda p: (-counts[p], p)):
+            if counts[(a, b)] < cfg.screen_min_matches:
+                break
+            ra, rb = find(a), find(b)
+            if ra != rb:
+                parent[ra] = rb
+                chosen.add((a, b))
+        return sorted(chosen)
+
+    def _extra_pairs(
+        self, images: ImageSet, frames: tuple[int, ...], tried: list[tuple[int, int]]
+    ) -> list[tuple[int, int]]:
+        """More pairs for weakly connected frames of an exhaustive window: a frame with fewer than
+        ``min_verified_partners`` verified pairs among ``tried`` is matched with its next best
+        screening partners (in screening order, at most ``exhaustive_neighbours`` more) until it
+        has that many. A frame on a single verified pair hangs on that one pair's rotation (and
+        no triangle can check it), so a few more partners are worth their matching time."""
+        cfg = self.config
+        want = cfg.min_verified_partners
+        if want <= 0 or cfg.exhaustive_neighbours <= 0:
+            return []
+        done = set(tried)
+        degree = dict.fromkeys(frames, 0)
+        for a, b in tried:
+            if self.pair(images, a, b) is not None:
+                degree[a] += 1
+                degree[b] += 1
+        extra: list[tuple[int, int]] = []
+        for f in frames:
+            if degree[f] >= want:
+                continue
+            ranked = sorted(
+                (g for g in frames if g != f and (min(f, g), max(f, g)) not in done),
+                key=lambda g: (-(self.screen_count(images, f, g) or 0), g),
+            )
+            for g in ranked[: cfg.exhaustive_neighbours]:
+                key = (min(f, g), max(f, g))
+                done.add(key)
+                extra.append(key)
+                if self.pair(images, *key) is not None:
+                    degree[f] += 1
+                    degree[g] += 1
+                    if degree[f] >= want:
+                        break
+        return extra
+
     # ---- keyframes ------------------------------------------------------------------------
     def coverage(self, images: ImageSet, frame: int, keyframes: tuple[int, ...]) -> float:
         """Fraction of ``frame``'s feature-holding grid cells that hold a verified match into
@@ -427,7 +549,7 @@ class ClassicalFrontend:
             pairing = "all" if (not images.ordered and len(frames) == len(images)) else "keyframes"
         if pairing == "all":
             keyframes = tuple(sorted(frames))
-            pairs = [(a, b) for n, a in enumerate(keyframes) for b in keyframes[n + 1 :]]
+            pairs = self.candidate_pairs(images, keyframes)
         else:
             # Frames shared with the next window: the last (size - stride) frames; we cannot see
             # the plan here, so keep one keyframe in the second half of the window.
@@ -448,6 +570,8 @@ class ClassicalFrontend:
                         seen.add(key)
                         pairs.append((k, f))
         geoms = [(a, b, self.pair(images, a, b)) for a, b in pairs]
+        if pairing == "all":
+            geoms += [(a, b, self.pair(images, a, b)) for a, b in self._extra_pairs(images, keyframes, pairs)]
         Ks = self.intrinsics(images)
         matches: list[PairMatches] = []
         for a, b, g in geoms:
@@ -457,6 +581,12 @@ class ClassicalFrontend:
             if m is None:
                 continue
             matches.append(m if m.i == a else self._swap(m))
+        if pairing == "all" and self.config.max_cycle_error_deg is not None:
+            rotations = {
+                (m.i, m.j) if m.i < m.j else (m.j, m.i): m.R_ji if m.i < m.j else m.R_ji.T for m in matches
+            }
+            drop = rotation_cycle_filter(rotations, self.config.max_cycle_error_deg)
+            matches = [m for m in matches if (min(m.i, m.j), max(m.i, m.j)) not in drop]
         priors = {f: FramePrior(frame=f, K=Ks[int(images.camera_of_image[f])].copy()) for f in frames}
         logger.debug(
             "window %d: %d frames, %d keyframes, %d/%d pairs verified",
