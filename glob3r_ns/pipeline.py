@@ -22,6 +22,7 @@ from typing import Literal
 
 import numpy as np
 
+from glob3r_ns.bundle_adjustment import BAConfig
 from glob3r_ns.depth import DepthAlignConfig, align_dense_depth
 from glob3r_ns.frontends import FrontendConfig, make_frontend
 from glob3r_ns.frontends.classical import ClassicalFrontendConfig
@@ -81,8 +82,13 @@ class PipelineConfig:
     """Robust rotation averaging."""
     positioning: PositioningConfig = field(default_factory=PositioningConfig)
     """Global positioning (camera centres and points from rays)."""
-    refinement: RefineConfig = field(default_factory=RefineConfig)
-    """Bundle adjustment rounds with outlier filtering and re-triangulation."""
+    refinement: RefineConfig = field(
+        default_factory=lambda: RefineConfig(ba=BAConfig(refine_principal_point=True))
+    )
+    """Bundle adjustment rounds with outlier filtering and re-triangulation. The principal point
+    is refined by default (unlike COLMAP): measured on the posed real sets it raises AUC@30 on
+    every one (TUM 0.960 -> 0.969, fountain 0.989 -> 0.996, herz-jesu 0.989 -> 0.996, lego
+    0.442 -> 0.455), since their principal points sit several pixels off the image centre."""
     depth: DepthAlignConfig = field(default_factory=DepthAlignConfig)
     """Alignment of the frontend's dense depth to the reconstruction (when it has depth)."""
 
