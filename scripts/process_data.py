@@ -39,9 +39,7 @@ from typing import Annotated, Literal
 
 import numpy as np
 import tyro
-from rich.console import Console
-from rich.progress import BarColumn, Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
-from rich.table import Table
+from glob3r_ns.scripts.console import CONSOLE, make_progress, pose_error_table, stage_time_table
 
 from glob3r_ns.export import copy_image_upright, export_reconstruction, write_downscales
 from glob3r_ns.pipeline import PipelineConfig
@@ -50,7 +48,6 @@ from glob3r_ns.types import CameraModel
 
 __all__ = ["ProcessDataError", "ProcessGlob3r", "commands", "entrypoint", "glob3r_entrypoint"]
 
-CONSOLE = Console(width=120)
 logger = logging.getLogger(__name__)
 
 VIDEO_EXTENSIONS = (".mp4", ".mov", ".avi", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg", ".wmv", ".mts")
@@ -338,7 +335,7 @@ class ProcessGlob3r:
         timings: dict[str, float] = {}
         renamed: dict[str, str] = {}
         try:
-            with _progress() as progress:
+            with make_progress() as progress:
                 t0 = time.perf_counter()
                 if self.skip_image_processing:
                     image_dir = data
@@ -399,13 +396,7 @@ class ProcessGlob3r:
             CONSOLE.print(
                 f"[yellow]Not registered (left out of transforms.json):[/yellow] {export.unregistered}"
             )
-        table = Table(title="Time per stage")
-        table.add_column("stage")
-        table.add_column("seconds", justify="right")
-        for name, sec in timings.items():
-            table.add_row(name, f"{sec:.2f}")
-        table.add_row("[bold]total[/bold]", f"[bold]{total_s:.2f}[/bold]")
-        CONSOLE.print(table)
+        CONSOLE.print(stage_time_table(timings, total_s))
         out = export.output_dir
         depth = ", depth/ + confidence/" if export.depth_dir is not None else ""
         CONSOLE.print(
@@ -436,32 +427,8 @@ class ProcessGlob3r:
         names = [original[n] for n in rec.names]
         focal = rec.cameras.params[rec.camera_of_image, 0] / result.images.scales
         m = pose_metrics(names, rec.poses, gt, focal_pred=focal)
-        table = Table(title="Pose error against the known cameras")
-        for col in ("registered", "RRA@1", "RTA@1", "AUC@5", "AUC@30", "ATE / extent", "focal error"):
-            table.add_column(col, justify="right")
-        table.add_row(
-            f"{m.num_registered}/{m.num_images}",
-            f"{m.rra1:.3f}",
-            f"{m.rta1:.3f}",
-            f"{m.auc5:.3f}",
-            f"{m.auc30:.3f}",
-            f"{m.ate_rmse_relative:.2e}",
-            f"{100 * m.focal_error:.2f} %",
-        )
-        CONSOLE.print(table)
+        CONSOLE.print(pose_error_table(m))
         return m
-
-
-def _progress() -> Progress:
-    return Progress(
-        SpinnerColumn(),
-        TextColumn("[bold blue]{task.description}"),
-        BarColumn(),
-        TextColumn("{task.completed}/{task.total}"),
-        TimeElapsedColumn(),
-        console=CONSOLE,
-        transient=False,
-    )
 
 
 # ----------------------------------------------------------------------------- entry points

@@ -14,17 +14,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import tyro
-from rich.console import Console
-from rich.progress import BarColumn, Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
-from rich.table import Table
+from glob3r_ns.scripts.console import CONSOLE as console
+from glob3r_ns.scripts.console import make_progress, pose_error_table, stage_time_table
 
 from glob3r_ns.image_io import ImageLoadError
 from glob3r_ns.pipeline import PipelineConfig, PipelineResult, ReconstructionError, reconstruct
 from glob3r_ns.synthetic import SyntheticConfig
 
-__all__ = ["Reconstruct", "entrypoint", "make_progress", "print_summary"]
-
-console = Console()
+__all__ = ["Reconstruct", "entrypoint", "print_summary", "run_and_report"]
 
 
 @dataclass
@@ -72,33 +69,8 @@ class Reconstruct:
             gt,
             focal_pred=rec.cameras.params[rec.camera_of_image, 0] / result.images.scales,
         )
-        table = Table(title="Pose error against the known cameras")
-        for col in ("registered", "RRA@1", "RTA@1", "AUC@5", "AUC@30", "ATE / extent", "focal error"):
-            table.add_column(col, justify="right")
-        table.add_row(
-            f"{m.num_registered}/{m.num_images}",
-            f"{m.rra1:.3f}",
-            f"{m.rta1:.3f}",
-            f"{m.auc5:.3f}",
-            f"{m.auc30:.3f}",
-            f"{m.ate_rmse_relative:.2e}",
-            f"{100 * m.focal_error:.2f} %",
-        )
-        console.print(table)
+        console.print(pose_error_table(m))
         return 0
-
-
-def make_progress() -> Progress:
-    """The rich progress display used by our commands (nerfstudio's look)."""
-    return Progress(
-        SpinnerColumn(),
-        TextColumn("[bold blue]{task.description}"),
-        BarColumn(),
-        TextColumn("{task.completed}/{task.total}"),
-        TimeElapsedColumn(),
-        console=console,
-        transient=False,
-    )
 
 
 def run_and_report(images: Path, output: Path | None, config: PipelineConfig) -> PipelineResult | None:
@@ -126,13 +98,7 @@ def print_summary(result: PipelineResult, total_s: float) -> None:
     )
     if result.dropped_images:
         console.print(f"[yellow]Not registered:[/yellow] {', '.join(result.dropped_images)}")
-    table = Table(title="Time per stage")
-    table.add_column("stage")
-    table.add_column("seconds", justify="right")
-    for name, sec in result.timings.items():
-        table.add_row(name, f"{sec:.2f}")
-    table.add_row("[bold]total[/bold]", f"[bold]{total_s:.2f}[/bold]")
-    console.print(table)
+    console.print(stage_time_table(result.timings, total_s))
     console.print(f"peak memory {result.peak_memory_mb:.0f} MB")
     if result.export is not None:
         out = result.export.output_dir
