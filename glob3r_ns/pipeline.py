@@ -22,13 +22,13 @@ from typing import Literal
 
 import numpy as np
 
-from glob3r_ns.bundle_adjustment import BAConfig
+from glob3r_ns.bundle_adjustment import BAConfig, bundle_adjust
 from glob3r_ns.depth import DepthAlignConfig, align_dense_depth
 from glob3r_ns.frontends import FrontendConfig, make_frontend
 from glob3r_ns.frontends.classical import ClassicalFrontendConfig
 from glob3r_ns.image_io import load_image_set
 from glob3r_ns.positioning import PositioningConfig, global_positioning
-from glob3r_ns.refinement import RefineConfig, refine
+from glob3r_ns.refinement import RefineConfig, RefineResult, refine
 from glob3r_ns.rotation_averaging import RotationAveragingConfig, average_rotations
 from glob3r_ns.tracks import build_tracks
 from glob3r_ns.types import (
@@ -82,13 +82,19 @@ class PipelineConfig:
     """Robust rotation averaging."""
     positioning: PositioningConfig = field(default_factory=PositioningConfig)
     """Global positioning (camera centres and points from rays)."""
-    refinement: RefineConfig = field(
-        default_factory=lambda: RefineConfig(ba=BAConfig(refine_principal_point=True))
-    )
-    """Bundle adjustment rounds with outlier filtering and re-triangulation. The principal point
-    is refined by default (unlike COLMAP): measured on the posed real sets it raises AUC@30 on
-    every one (TUM 0.960 -> 0.969, fountain 0.989 -> 0.996, herz-jesu 0.989 -> 0.996, lego
-    0.442 -> 0.455), since their principal points sit several pixels off the image centre."""
+    refinement: RefineConfig = field(default_factory=RefineConfig)
+    """Bundle adjustment rounds with outlier filtering and re-triangulation (principal point held
+    at the image centre; see ``refine_principal_point``)."""
+    refine_principal_point: bool = True
+    """After the rounds, free the principal point in one more bundle adjustment and keep the
+    result only if it stays within ``principal_point_max_offset`` of the image centre. Measured on
+    the posed real sets this raises AUC@30 on every one (TUM 0.960 -> 0.969, fountain 0.989 ->
+    0.996, herz-jesu 0.989 -> 0.996, lego 0.442 -> 0.455: their principal points sit several
+    pixels off centre); the guard keeps weakly constrained problems (a short orbit of small
+    images) from trading focal and principal point for a wrong solution."""
+    principal_point_max_offset: float = 0.05
+    """Largest accepted principal-point offset from the image centre, as a fraction of the longer
+    image side."""
     depth: DepthAlignConfig = field(default_factory=DepthAlignConfig)
     """Alignment of the frontend's dense depth to the reconstruction (when it has depth)."""
 
@@ -179,6 +185,26 @@ def _point_colors(images: ImageSet, tracks: Tracks) -> np.ndarray:
     return np.clip(np.round(acc / counts), 0, 255).astype(np.uint8)
 
 
+def _with_principal_point(ref: RefineResult, camera_of_image: np.ndarray, ba: BAConfig, max_offset: float):
+    """``ref`` after one more BA with the principal point free, if the principal point stays
+    within ``max_offset`` * longer side of the image centre; else ``ref`` unchanged."""
+    res = bundle_adjust(
+        ref.poses,
+        ref.cameras,
+        camera_of_image,
+        ref.points,
+        ref.tracks,
+        replace(ba, refine_principal_point=True),
+    )
+    sizes = ref.cameras.sizes.astype(np.float64)
+    offset = np.abs(res.cameras.params[:, 2:4] - sizes / 2.0).max(1) / sizes.max(1)
+    if not (np.all(offset < max_offset) and res.final_cost <= res.initial_cost):
+        logger.info("principal point not refined: offset %s of the image size", np.round(offset, 3))
+        return ref
+    error = np.linalg.norm(res.residuals, axis=1)
+    return replace(ref, poses=res.poses, cameras=res.cameras, points=res.points, reprojection_error=error)
+
+
 def _with_shared_intrinsics(images: ImageSet, shared: bool) -> ImageSet:
     if shared:
         return images
@@ -248,6 +274,10 @@ def run_pipeline(
             ref_config = replace(ref_config, ba=ba)
         inlier_tracks, kept = tracks.subset_with_index(pos.inlier_observations)
         ref = refine(pos.poses, cameras, images.camera_of_image, pos.points[kept], inlier_tracks, ref_config)
+        if config.refine_principal_point and images.known_cameras is None:
+            ref = _with_principal_point(
+                ref, images.camera_of_image, ref_config.ba, config.principal_point_max_offset
+            )
     priors: dict[int, FramePrior] = {}
     for p in predictions:
         priors.update({f: fp for f, fp in p.priors.items() if fp.depth is not None})
