@@ -314,8 +314,9 @@ def _env() -> dict[str, str]:
 def test_installed_ns_process_data_has_glob3r():
     """The console script pip/uv installed is ours and still offers nerfstudio's subcommands."""
     script = VENV_BIN / "ns-process-data"
-    if "glob3r_ns" not in script.read_text(errors="replace"):
-        pytest.skip("glob3r-ns entry points not installed yet (pip install -e . after pyproject update)")
+    assert "glob3r_ns" in script.read_text(errors="replace"), (
+        f"{script} is not glob3r-ns's: reinstall glob3r-ns after nerfstudio (make setup does)"
+    )
     top = subprocess.run(
         [str(script), "--help"], check=False, capture_output=True, text=True, env=_env(), timeout=300
     )
