@@ -85,10 +85,11 @@ class ClassicalFrontendConfig:
     pair when fewer than ``screen_min_matches`` survive (0 disables screening)."""
     screen_min_matches: int = 10
     """Fewest screening matches for a pair to be matched in full."""
-    exhaustive_neighbours: int = 8
+    exhaustive_neighbours: int = 12
     """Exhaustive windows: each image is matched in full only with the images it shares the most
     screening matches with (this many), plus the edges of a maximum spanning tree over the
-    screening counts so the candidate graph stays connected (0: match every pair in full)."""
+    screening counts so the candidate graph stays connected (0: match every pair in full).
+    12 was measured on nerf_synthetic_lego: AUC@30 0.511 against 0.442 with 8."""
     min_verified_partners: int = 3
     """Exhaustive windows: a frame with fewer verified pairs than this among its candidates is
     matched with up to ``exhaustive_neighbours`` further partners (next best screening counts)
