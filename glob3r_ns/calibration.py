@@ -51,23 +51,28 @@ def focal_cost(
     return float(np.sum(weights * np.minimum(r, cap)) / max(np.sum(weights), 1e-300))
 
 
-def informative_pairs(
-    F: np.ndarray,
-    width: int,
-    height: int,
-    min_factor: float = 0.3,
-    max_factor: float = 5.0,
-    grid: int = 120,
-    fit_max: float = 0.02,
-    contrast: float = 0.01,
-) -> np.ndarray:
-    """(P,) bool: pairs whose own cost pins the focal down (see module docstring).
+FIT_MAX = 0.02
+"""An informative pair's own cost minimum is below this."""
+CONTRAST = 0.01
+"""...and its cost rises by more than this at half and at twice that focal."""
 
-    F: (P, 3, 3) fundamental matrices normalised to unit Frobenius norm.
-    """
+
+def _log_grid(width: int, height: int, min_factor: float, max_factor: float, grid: int) -> np.ndarray:
+    """(G,) log-spaced focal search grid (natural log of pixels)."""
     scale = float(max(width, height))
-    log_f = np.linspace(np.log(min_factor * scale), np.log(max_factor * scale), grid)
-    C = np.stack([_pair_costs(np.exp(v), F, width, height) for v in log_f], 1)  # (P, G)
+    return np.linspace(np.log(min_factor * scale), np.log(max_factor * scale), grid)
+
+
+def _cost_matrix(F: np.ndarray, width: int, height: int, log_f: np.ndarray) -> np.ndarray:
+    """(P, G) uncapped cost of every pair at every grid focal."""
+    return np.stack([_pair_costs(np.exp(v), F, width, height) for v in log_f], 1)
+
+
+def _informative(
+    C: np.ndarray, log_f: np.ndarray, F: np.ndarray, width: int, height: int, fit_max: float, contrast: float
+) -> np.ndarray:
+    """(P,) bool from the (P, G) cost matrix ``C`` of pairs ``F`` on grid ``log_f``."""
+    grid = log_f.shape[0]
     best = np.argmin(C, 1)
     inside = (best > 0) & (best < grid - 1)  # a minimum at the search bound is no minimum
     rows = np.arange(F.shape[0])
@@ -77,6 +82,24 @@ def informative_pairs(
     double = np.array([_pair_costs(f * 2.0, F[p : p + 1], width, height)[0] for p, f in enumerate(f_best)])
     rise = np.minimum(half, double) - c_best
     return inside & (c_best < fit_max) & (rise > contrast)
+
+
+def informative_pairs(
+    F: np.ndarray,
+    width: int,
+    height: int,
+    min_factor: float = 0.3,
+    max_factor: float = 5.0,
+    grid: int = 120,
+    fit_max: float = FIT_MAX,
+    contrast: float = CONTRAST,
+) -> np.ndarray:
+    """(P,) bool: pairs whose own cost pins the focal down (see module docstring).
+
+    F: (P, 3, 3) fundamental matrices normalised to unit Frobenius norm.
+    """
+    log_f = _log_grid(width, height, min_factor, max_factor, grid)
+    return _informative(_cost_matrix(F, width, height, log_f), log_f, F, width, height, fit_max, contrast)
 
 
 def estimate_shared_focal(
@@ -109,17 +132,17 @@ def estimate_shared_focal(
     w = np.ones(F.shape[0]) if weights is None else np.asarray(weights, dtype=np.float64)
     if w.shape != (F.shape[0],):
         raise ValueError(f"weights must have shape ({F.shape[0]},), got {w.shape}")
-    scale = float(max(width, height))
-    useful = informative_pairs(F, width, height, min_factor, max_factor, grid)
+    log_f = _log_grid(width, height, min_factor, max_factor, grid)
+    C = _cost_matrix(F, width, height, log_f)  # computed once: informativeness and the shared cost
+    useful = _informative(C, log_f, F, width, height, FIT_MAX, CONTRAST)
     if useful.sum() < max(min_informative, min_informative_fraction * F.shape[0]):
-        return prior_factor * scale
+        return prior_factor * float(max(width, height))
     F, w = F[useful], w[useful]
-    log_f = np.linspace(np.log(min_factor * scale), np.log(max_factor * scale), grid)
 
     def total(v: float) -> float:
         return focal_cost(np.exp(v), F, w, width, height, cap)
 
-    costs = np.array([total(v) for v in log_f])
+    costs = (w[:, None] * np.minimum(C[useful], cap)).sum(0) / max(np.sum(w), 1e-300)  # = total on the grid
     k = int(np.argmin(costs))
     lo, hi = log_f[max(k - 1, 0)], log_f[min(k + 1, grid - 1)]
     res = minimize_scalar(total, bounds=(lo, hi), method="bounded", options={"xatol": 1e-6})
