@@ -5,7 +5,10 @@ Same cameras (SIMPLE_RADIAL, shared), points, observations, robust loss, refined
 coordinate held; COLMAP's TWO_CAMS_FROM_WORLD may pick other images, the cost is gauge-invariant),
 stopping tolerances (function 1e-6, parameter 1e-8, gradient 1e-10, 100 iterations) and thread
 count. Ceres time is ``BundleAdjuster.solve()`` only; ours is the whole ``bundle_adjust`` call
-(set-up and conversion included). Prints a table and one line of median ratios.
+(set-up and conversion included). Each solver runs ``--repeats`` times, alternating with the
+other on the same problem, and the fastest run of each is reported (the machine's speed drifts
+by tens of percent over minutes; alternating and taking the minimum keeps the ratio fair). Prints
+a table and one line of median ratios.
 
     python benchmarks/bench_ba.py                       # CPU, 20..500 cameras
     python benchmarks/bench_ba.py --sizes 20 50 --threads 1
@@ -112,6 +115,9 @@ def main() -> None:
     parser.add_argument("--loss-scale", type=float, default=1.0)
     parser.add_argument("--threads", type=int, default=1, help="threads for both Ceres and torch")
     parser.add_argument("--device", default="cpu", help="'cuda': compare our solver on CPU and CUDA")
+    parser.add_argument(
+        "--repeats", type=int, default=3, help="alternating runs of each solver (fastest kept)"
+    )
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     cfg = BAConfig(loss=args.loss, loss_scale_px=args.loss_scale, num_threads=args.threads)
@@ -145,9 +151,13 @@ def main() -> None:
     for n in args.sizes:
         scene = make_scene(n, args.points_per_image, args.views_per_point, args.noise_px, k1=-0.05, seed=n)
         poses, cameras, points = perturb(scene, seed=n + 1)
-        rec = to_colmap(poses, cameras, points, scene.tracks)
-        t_c, cost_c, init_c, it_c = run_ceres(rec, cfg, args.threads)
-        t_o, res = run_ours(poses, cameras, scene.camera_of_image, points, scene.tracks, cfg)
+        t_c = t_o = float("inf")
+        for _ in range(max(1, args.repeats)):
+            rec = to_colmap(poses, cameras, points, scene.tracks)  # Ceres refines it in place
+            t, cost_c, init_c, it_c = run_ceres(rec, cfg, args.threads)
+            t_c = min(t_c, t)
+            t, res = run_ours(poses, cameras, scene.camera_of_image, points, scene.tracks, cfg)
+            t_o = min(t_o, t)
         if abs(init_c - res.initial_cost) > 1e-6 * init_c:
             print(f"warning: initial costs differ (ceres {init_c:.6g}, ours {res.initial_cost:.6g})")
         cost_ratios.append(res.final_cost / cost_c)
@@ -159,7 +169,8 @@ def main() -> None:
         )
     print(
         f"ours/ceres: final cost ratio median {np.median(cost_ratios):.5f} (max {max(cost_ratios):.5f}), "
-        f"wall time ratio median {np.median(time_ratios):.3f} (max {max(time_ratios):.3f}), threads={args.threads}"
+        f"wall time ratio median {np.median(time_ratios):.3f} (max {max(time_ratios):.3f}), threads={args.threads}, "
+        f"fastest of {max(1, args.repeats)} alternating runs"
     )
 
 

@@ -27,12 +27,14 @@ Solver: Ceres' Levenberg-Marquardt trust region (diagonal damping ``diag(J^T J) 
 clamped to [1e-6, 1e32], radius update by the gain ratio). Each step eliminates the points with
 batched 3x3 inverses and assembles the reduced camera system densely in image blocks over
 per-image "virtual" camera variables (pose and the image's intrinsics, folded onto the shared
-intrinsics at the end): each image's own block is one matrix product over its contiguous
+intrinsics at the end): each image's own block is a few matrix products over its contiguous
 observations, each image pair's block one batched product over the observation pairs that share
 a point; per-point and per-image sums are sparse 0/1 (CSR) matrix products. The system is
 solved by Cholesky (``torch.linalg.cholesky_ex``, no host sync); points are back-substituted.
-The Jacobian of every observation is one fused (O, 2, c + 4) tensor. Step acceptance and
-trust-region updates happen on the device with ``torch.where``; the host reads one flag every
+The Jacobians and residuals of all observations are one fused (2, 4 + c, O) tensor with the
+observations last ("structure of arrays"): every elementwise product then runs over O contiguous
+values, which on the CPU is 5-15x faster than broadcasting over tiny trailing (2, 3) blocks.
+Step acceptance and trust-region updates happen on the device with ``torch.where``; the host reads one flag every
 ``check_every`` iterations to stop early, and iterations after convergence are masked no-ops, so
 the result does not depend on ``check_every``.
 """
@@ -203,6 +205,25 @@ def _inv3(M: torch.Tensor) -> torch.Tensor:
     return adj / det[..., None, None]
 
 
+def _cholesky_inverse_factor3(M: torch.Tensor) -> torch.Tensor:
+    """``L^-1`` (..., 3, 3), lower triangular, where ``M = L L^T`` is the Cholesky factorisation of
+    symmetric positive definite 3x3 blocks (closed form, no host sync; NaN where M is not positive
+    definite), so that ``M^-1 = L^-T L^-1``."""
+    a00, a10, a11 = M[..., 0, 0], M[..., 1, 0], M[..., 1, 1]
+    a20, a21, a22 = M[..., 2, 0], M[..., 2, 1], M[..., 2, 2]
+    l00 = torch.sqrt(a00)
+    l10, l20 = a10 / l00, a20 / l00
+    l11 = torch.sqrt(a11 - l10 * l10)
+    l21 = (a21 - l20 * l10) / l11
+    l22 = torch.sqrt(a22 - l20 * l20 - l21 * l21)
+    i00, i11, i22 = 1.0 / l00, 1.0 / l11, 1.0 / l22
+    i10 = -l10 * i00 * i11
+    i21 = -l21 * i11 * i22
+    i20 = -(l20 * i00 + l21 * i10) * i22
+    z = torch.zeros_like(a00)
+    return torch.stack([i00, z, z, i10, i11, z, i20, i21, i22], -1).reshape(M.shape)
+
+
 def project_with_jacobians(
     R: torch.Tensor,  # (O, 3, 3) cam_from_world rotation of each observation's image
     t: torch.Tensor,  # (O, 3)
@@ -303,6 +324,80 @@ def _pair_buckets(a: np.ndarray, b: np.ndarray, key: np.ndarray, N: int, pad: in
     return buckets
 
 
+# Cost model of the two ways to assemble the point part of the reduced camera system, in seconds
+# on one core of the 2-core CI CPU: per float64 moved by a gather, per float64 scattered, per GEMM
+# flop, per torch call. Only the choice between the two depends on it, never the result.
+_T_GATHER, _T_SCATTER, _T_FLOP, _T_CALL = 5e-9, 8e-9, 1.0 / 57e9, 1.5e-5
+_DENSE_MAX = 2**25  # entries of each dense chunk buffer (256 MiB in float64)
+
+
+def _plan_dense_chunks(img: np.ndarray, pt: np.ndarray, N: int, c: int) -> np.ndarray | None:
+    """(P,) chunk of every point for the dense Schur assembly, or None when the per-pair products
+    are cheaper (by the cost model above).
+
+    img, pt: (O,) image and point of each observation, sorted by image. A chunk holds the points
+    whose first image lies in ``[j s, (j + 1) s)``; its dense matrix has 3 rows per point and ``c``
+    columns per image that its observations touch, so for ordered images (each point seen by a few
+    neighbouring views) ``s`` a few views wide gives small dense products, and one chunk with every
+    image suits small problems. Tries ``s = 1, 2, 4, ...`` up to N."""
+    O = img.shape[0]
+    used, first_obs, m = np.unique(pt, return_index=True, return_counts=True)
+    first = np.zeros(int(pt.max()) + 1 if O else 0, np.int64)
+    first[used] = img[first_obs]  # observations are sorted by image: the first one is the lowest
+    pairs = float((m * (m - 1) // 2).sum())
+    best_time = 1.3 * pairs * 6 * c * _T_GATHER + 3 * c * O * _T_GATHER + 3 * N * _T_CALL
+    best = None
+    s = 1
+    while True:
+        chunk_of_point = first // s
+        keys = np.unique(chunk_of_point[pt] * N + img)  # (chunk, image) pairs present
+        w = np.bincount(keys // N)
+        K = np.bincount(chunk_of_point[used], minlength=w.shape[0])
+        live = K > 0
+        size = int((3 * K * w * c).sum())
+        t = float((2.0 * (w[live] * c) ** 2 * 3 * K[live]).sum()) * _T_FLOP
+        t += 3 * live.sum() * _T_CALL + 3 * c * O * _T_SCATTER
+        if size <= _DENSE_MAX and t < best_time:
+            best_time, best = t, chunk_of_point
+        if s >= N:
+            return best
+        s *= 2
+
+
+def _dense_chunks(img: np.ndarray, pt: np.ndarray, chunk_of_point: np.ndarray, N: int):
+    """Index structures of the dense Schur assembly for a chunking of the points.
+
+    Every chunk's dense (3 K, w c) matrix (rows: its points x 3, columns: its images x c) is stored
+    as 3 K w consecutive rows of c values in one (num_rows, c) buffer. Returns (rows (3 O,) int64,
+    num_rows, chunks): ``rows[3 o + k]`` is the buffer row of row k of observation o's (3, c)
+    block; chunks are (first row, 3 K, w, block keys (w * w,) = image_a * N + image_b)."""
+    ch = chunk_of_point[pt]  # (O,)
+    keys = np.unique(ch * N + img)
+    kc = keys // N
+    chunk_ids = np.unique(kc)
+    starts = np.searchsorted(kc, chunk_ids)
+    w = np.diff(np.r_[starts, keys.shape[0]])
+    li = np.searchsorted(keys, ch * N + img) - starts[np.searchsorted(chunk_ids, ch)]  # local image
+    used = np.unique(pt)
+    order = used[np.lexsort((used, chunk_of_point[used]))]  # points by chunk, then id
+    cj = np.searchsorted(chunk_ids, chunk_of_point[order])
+    K = np.bincount(cj, minlength=chunk_ids.shape[0])
+    rank = np.empty(int(pt.max()) + 1, np.int64)
+    rank[order] = np.arange(order.shape[0]) - np.repeat(np.cumsum(K) - K, K)  # local point
+    offsets = np.r_[0, np.cumsum(3 * K * w)]
+    j = np.searchsorted(chunk_ids, ch)
+    rows = (
+        offsets[j][:, None] + (rank[pt][:, None] * 3 + np.arange(3)) * w[j][:, None] + li[:, None]
+    )  # (O, 3)
+    chunks = []
+    for q in range(chunk_ids.shape[0]):
+        images = keys[starts[q] : starts[q] + w[q]] % N
+        chunks.append(
+            (int(offsets[q]), int(3 * K[q]), int(w[q]), (images[:, None] * N + images[None, :]).ravel())
+        )
+    return rows.reshape(-1), int(offsets[-1]), chunks
+
+
 @dataclass
 class _Problem:
     """Index structures of one adjustment (tensors on the solve device).
@@ -315,7 +410,7 @@ class _Problem:
     img: torch.Tensor  # (O,) compact image index of each active observation
     cam: torch.Tensor  # (O,) compact camera index
     pt: torch.Tensor  # (O,) point index
-    uv: torch.Tensor  # (O, 2)
+    uv: torch.Tensor  # (2, O) observed pixels, observation-last like every per-observation tensor
     w: torch.Tensor  # (O,) confidence weights
     A: torch.Tensor  # (k, 8) free-intrinsics map
     intr_cols: tuple[tuple[int, ...], ...]  # the OpenCV params each free intrinsic moves (rows of A)
@@ -326,14 +421,22 @@ class _Problem:
     intr_free: torch.Tensor  # (C, k) bool
     pt_free: torch.Tensor  # (P,) bool (points with observations, unless fix_points)
     by_point: torch.Tensor  # (P, O) sparse CSR 0/1: sums over the observations of each point
-    by_image: torch.Tensor  # (N, O) sparse CSR 0/1: sums over the observations of each image
     vmap: torch.Tensor  # (N c,) true variable of each virtual camera-side variable
     fold: bool  # vmap is not the identity (intrinsics are refined)
+    cam_of_img: torch.Tensor  # (N,) compact camera of each image
+    held: torch.Tensor  # indices of the held true camera-side variables (pose_free / intr_free False)
     img_slices: list[tuple[int, int]]  # (N,) [start, end) of each image's observations
     # pairs of observations of one point in two images (oriented img[a] <= img[b]), in buckets of
     # image-pair blocks of similar size: (block index i * N + j (u,), block index j * N + i (u,),
     # first observations (u, m), second observations (u, m)), padded with O
     pp_buckets: list[tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]]
+    # or, when cheaper (``_plan_dense_chunks``), dense chunks instead of the pairs (pp_buckets empty):
+    # the buffer row (3 O,) of each observation's three G rows (observation-major), the buffer of
+    # all chunks' (3 K, w c) matrices as (rows, c) (zero outside those rows), and per chunk
+    # (first row, 3 K, w, block keys (w * w,))
+    dense_rows: torch.Tensor | None = None
+    dense_buffer: torch.Tensor | None = None
+    dense_chunks: list[tuple[int, int, int, torch.Tensor]] | None = None
 
 
 def _segment_matrix(group: np.ndarray, n: int, device: torch.device, dtype: torch.dtype) -> torch.Tensor:
@@ -404,12 +507,15 @@ def _build_problem(
     v = np.arange(c)
     vmap = np.where(v < 6, 6 * np.arange(N)[:, None] + v, 6 * N + k * cam_of_img[:, None] + v - 6)
 
-    # pairs of observations of the same point, oriented so that img[a] <= img[b]
-    order = np.argsort(pt, kind="stable")
-    a, b = _pairs_within_groups(order, pt[order])
-    swap = img[a] > img[b]
-    a, b = np.where(swap, b, a), np.where(swap, a, b)
-    pp_buckets = _pair_buckets(a, b, img[a] * N + img[b], N, pad=O)
+    chunk_of_point = _plan_dense_chunks(img, pt, N, c) if O else None
+    pp_buckets = []
+    if chunk_of_point is None and O:
+        # pairs of observations of the same point, oriented so that img[a] <= img[b]
+        order = np.argsort(pt, kind="stable")
+        a, b = _pairs_within_groups(order, pt[order])
+        swap = img[a] > img[b]
+        a, b = np.where(swap, b, a), np.where(swap, a, b)
+        pp_buckets = _pair_buckets(a, b, img[a] * N + img[b], N, pad=O)
     bounds = np.r_[0, np.cumsum(np.bincount(img, minlength=N))]
 
     def T(x, dt=torch.long):
@@ -419,7 +525,7 @@ def _build_problem(
         img=T(img),
         cam=T(cam),
         pt=T(pt),
-        uv=T(tracks.uv[obs], dtype),
+        uv=T(tracks.uv[obs].T, dtype),
         w=T(tracks.confidence[obs], dtype),
         A=T(A, dtype),
         intr_cols=tuple(tuple(int(m) for m in np.flatnonzero(row)) for row in A),
@@ -430,12 +536,18 @@ def _build_problem(
         intr_free=T(intr_free, torch.bool),
         pt_free=T(pt_free, torch.bool),
         by_point=_segment_matrix(pt, P, device, dtype),
-        by_image=_segment_matrix(img, N, device, dtype),
         vmap=T(vmap.reshape(-1)),
         fold=k > 0,
+        cam_of_img=T(cam_of_img),
+        held=T(np.flatnonzero(~np.r_[pose_free.reshape(-1), intr_free.reshape(-1)])),
         img_slices=[(int(bounds[i]), int(bounds[i + 1])) for i in range(N)],
         pp_buckets=[(T(bi * N + bj), T(bj * N + bi), T(ia), T(ib)) for bi, bj, ia, ib in pp_buckets],
     )
+    if chunk_of_point is not None:
+        rows, num_rows, chunks = _dense_chunks(img, pt, chunk_of_point, N)
+        prob.dense_rows = T(rows)
+        prob.dense_buffer = torch.zeros(num_rows, c, dtype=dtype, device=device)
+        prob.dense_chunks = [(r0, k3, w, T(keys)) for r0, k3, w, keys in chunks]
     return prob, obs, images, cams
 
 
@@ -443,35 +555,57 @@ def _build_problem(
 # The solver (torch, on the device)
 
 
-def _linearise(prob: _Problem, R, t, params, X) -> torch.Tensor:
-    """(O, 2, 3 + 1 + c) Jacobians and residual of each observation's two pixel rows, columns
-    ``[point (3), residual (1), rotation update (3), translation (3), free intrinsics (k)]``
-    (the same derivatives as ``project_with_jacobians``, fused into one tensor)."""
-    Ro, X_o = _take(R, prob.img), _take(X, prob.pt)
-    RX = (Ro @ X_o[..., None])[..., 0]
-    Xc = RX + _take(t, prob.img)
-    z = Xc[:, 2]
+def _gather(table: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    """``table[:, index]`` for a (k, n) table and an (O,) index: (k, O)."""
+    return torch.index_select(table, 1, index)
+
+
+def _per_obs(x: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    """(n, *s) per-image / per-camera / per-point values -> (prod(s), O) in observation layout."""
+    return _gather(x.reshape(x.shape[0], -1).T.contiguous(), index)
+
+
+def _sum_by(segments: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    """(k, O) per-observation values summed by the (n, O) CSR 0/1 matrix ``segments``: (n, k)."""
+    return segments @ x.T
+
+
+def _project(prob: _Problem, R, t, params, X, jacobians: bool) -> torch.Tensor:
+    """Residuals ``projected - observed`` (2, O), or with ``jacobians`` the (2, 4 + c, O) tensor:
+    for the u and v rows of every observation the columns ``[point (3), residual (1), rotation
+    update (3), translation (3), free intrinsics (k)]``. Observation-last ("structure of arrays")
+    layout, so that every elementwise operation runs over O contiguous values. The derivatives are
+    those of ``project_with_jacobians`` (checked against autograd in the tests)."""
+    O = prob.pt.shape[0]
+    Ro = _per_obs(R, prob.img).reshape(3, 3, O)  # Ro[i, j, o] = R[img[o]][i, j]
+    Xo = _per_obs(X, prob.pt)  # (3, O)
+    RX = Ro[:, 0] * Xo[0] + Ro[:, 1] * Xo[1] + Ro[:, 2] * Xo[2]
+    Xc = RX + _per_obs(t, prob.img)
+    z = Xc[2]
     z = torch.where(z.abs() < 1e-12, torch.full_like(z, 1e-12), z)
     iz = 1.0 / z
-    x, y = Xc[:, 0] * iz, Xc[:, 1] * iz
-    fx, fy, cx, cy, k1, k2, p1, p2 = _take(params, prob.cam).unbind(-1)
+    x, y = Xc[0] * iz, Xc[1] * iz
+    # one camera: its parameters broadcast as 0-d tensors, no per-observation copy
+    cam_params = params[0] if prob.C == 1 else _per_obs(params, prob.cam)
+    fx, fy, cx, cy, k1, k2, p1, p2 = cam_params.unbind(0)
     xx, yy, xy = x * x, y * y, x * y
     r2 = xx + yy
     radial = 1.0 + k1 * r2 + k2 * r2 * r2
     xd = x * radial + 2.0 * p1 * xy + p2 * (r2 + 2.0 * xx)
     yd = y * radial + p1 * (r2 + 2.0 * yy) + 2.0 * p2 * xy
-    res = torch.stack([fx * xd + cx, fy * yd + cy], -1) - prob.uv
+    res = torch.stack([fx * xd + cx, fy * yd + cy]) - prob.uv
+    if not jacobians:
+        return res
     dr = 2.0 * (k1 + 2.0 * k2 * r2)
     dxx = radial + xx * dr + 2.0 * p1 * y + 6.0 * p2 * x
     dxy = xy * dr + 2.0 * p1 * x + 2.0 * p2 * y
     dyy = radial + yy * dr + 6.0 * p1 * y + 2.0 * p2 * x
     fxz, fyz = fx * iz, fy * iz
     J_cam = torch.stack(
-        [dxx * fxz, dxy * fxz, -(dxx * x + dxy * y) * fxz, dxy * fyz, dyy * fyz, -(dxy * x + dyy * y) * fyz],
-        -1,
-    ).reshape(-1, 2, 3)
-    J_pt = J_cam @ Ro
-    J_rot = torch.linalg.cross(RX[:, None, :].expand_as(J_cam), J_cam, dim=-1)  # -(J_cam [R X]_x)
+        [dxx * fxz, dxy * fxz, -(dxx * x + dxy * y) * fxz, dxy * fyz, dyy * fyz, -(dxy * x + dyy * y) * fyz]
+    ).reshape(2, 3, O)  # d pixel / d X_cam (= d pixel / d t)
+    J_pt = J_cam[:, 0, None] * Ro[0] + J_cam[:, 1, None] * Ro[1] + J_cam[:, 2, None] * Ro[2]
+    J_rot = torch.linalg.cross(RX.expand(2, 3, O), J_cam, dim=1)  # -(J_cam [R X]_x)
     # d pixel / d OpenCV param m (u row, v row); None is an exact zero
     one = None
     u8 = (
@@ -502,25 +636,25 @@ def _linearise(prob: _Problem, R, t, params, X) -> torch.Tensor:
         for ms in prob.intr_cols:
             terms = [row[m]() for m in ms if row[m] is not None]
             cols.append(sum(terms[1:], terms[0]) if terms else zero)
-    parts = [J_pt, res[..., None], J_rot, J_cam]
+    parts = [J_pt, res[:, None], J_rot, J_cam]
     if cols:
-        parts.append(torch.stack(cols, -1).reshape(-1, 2, len(prob.intr_cols)))
-    return torch.cat(parts, -1)
+        parts.append(torch.stack(cols).reshape(2, len(prob.intr_cols), O))
+    return torch.cat(parts, 1)
 
 
 def _residuals(prob: _Problem, R, t, params, X, jacobians: bool) -> torch.Tensor:
-    """(O, 2) residuals, or with ``jacobians`` the (O, 2, c + 4) tensor of ``_linearise``."""
-    if jacobians:
-        return _linearise(prob, R, t, params, X)
-    uv = project_with_jacobians(
-        _take(R, prob.img), _take(t, prob.img), _take(params, prob.cam), _take(X, prob.pt), False
-    )
-    return uv - prob.uv
+    """(2, O) residuals, or with ``jacobians`` the (2, 4 + c, O) tensor of ``_project``."""
+    return _project(prob, R, t, params, X, jacobians)
 
 
 def _cost(prob: _Problem, r: torch.Tensor, config: BAConfig):
-    rho, drho = robust_loss((r * r).sum(-1), config.loss, config.loss_scale_px)
+    """Cost of the (2, O) residuals and the (O,) IRLS weights ``w rho'``."""
+    rho, drho = robust_loss(r[0] * r[0] + r[1] * r[1], config.loss, config.loss_scale_px)
     return 0.5 * (prob.w * rho).sum(), prob.w * drho
+
+
+def _zeros(*shape, like: torch.Tensor) -> torch.Tensor:
+    return torch.zeros(shape, dtype=like.dtype, device=like.device)
 
 
 def _take(x: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
@@ -528,94 +662,139 @@ def _take(x: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
     return torch.index_select(x, 0, index.reshape(-1)).reshape(index.shape + x.shape[1:])
 
 
-def _zeros(*shape, like: torch.Tensor) -> torch.Tensor:
-    return torch.zeros(shape, dtype=like.dtype, device=like.device)
-
-
-def _solve_step(prob: _Problem, Jr: torch.Tensor, wr: torch.Tensor, mu: torch.Tensor):
+def _solve_step(prob: _Problem, J: torch.Tensor, wr: torch.Tensor, mu: torch.Tensor):
     """One damped Gauss-Newton step by the Schur complement over points.
 
-    Jr: (O, 2, c + 4) from ``_linearise``; wr: (O,) IRLS weights; ``mu`` the LM damping
+    J: (2, 4 + c, O) from ``_project``; wr: (O,) IRLS weights; ``mu`` the LM damping
     (1 / trust radius), a 0-d tensor. Returns (d_pose (N, 6), d_intr (C, k), d_pt (P, 3),
     gradient max-norm, model cost decrease, ok flag)."""
     N, C, P, k = prob.N, prob.C, prob.P, prob.A.shape[0]
     c = 6 + k
-    O = Jr.shape[0]
+    O = J.shape[2]
     n = 6 * N + k * C
-    WJr = wr[:, None, None] * Jr  # (O, 2, c + 4): weighted Jacobian and weighted residual
-    J_pt, J_c, Wr, WJ_c = Jr[:, :, :3], Jr[:, :, 4:], WJr[:, :, 3], WJr[:, :, 4:]
-    ptf = prob.pt_free.to(Jr.dtype)
-    fm = torch.cat([prob.pose_free.reshape(-1), prob.intr_free.reshape(-1)]).to(Jr.dtype)
+    WJ = J * wr  # (2, 4 + c, O): weighted Jacobian and weighted residual
+    Jp, Jc = J[:, :3], J[:, 4:]
+    ptf = prob.pt_free.to(J.dtype)
+    fm = torch.cat([prob.pose_free.reshape(-1), prob.intr_free.reshape(-1)]).to(J.dtype)
 
-    # per observation  J_pt^T W [J_pt, r]  (O, 3, 4), summed per point: H_pp and g_p
-    T = J_pt[:, 0, :, None] * WJr[:, 0, None, :4] + J_pt[:, 1, :, None] * WJr[:, 1, None, :4]
-    Tp = (prob.by_point @ T.reshape(O, 12)).reshape(P, 3, 4)
+    # per observation  J_pt^T W [J_pt, r]  (3, 4, O), summed per point: H_pp and g_p
+    T = Jp[0, :, None] * WJ[0, None, :4] + Jp[1, :, None] * WJ[1, None, :4]
+    Tp = _sum_by(prob.by_point, T.reshape(12, O)).reshape(P, 3, 4)
     Hpp, gp = Tp[:, :, :3], Tp[:, :, 3] * ptf[:, None]
-    # camera-point coupling E^T = J_pt^T W J_c (O, 3, c), in a buffer padded with a zero row
-    E_pad = torch.empty(O + 1, 3, c, dtype=Jr.dtype, device=Jr.device)
-    E_pad[O] = 0.0
-    Et = E_pad[:O]
-    torch.mul(J_pt[:, 0, :, None], WJ_c[:, 0, None, :], out=Et)
-    Et.addcmul_(J_pt[:, 1, :, None], WJ_c[:, 1, None, :])
-    # camera side: diag(J_c^T W J_c) and J_c^T W r per image, folded onto the true variables
-    DG = prob.by_image @ torch.cat([(J_c * WJ_c).sum(1), (J_c * Wr[..., None]).sum(1)], 1)
+    # camera-point coupling E^T = J_pt^T W J_c per observation (3, c, O)
+    Et = Jp[0, :, None] * WJ[0, None, 4:]
+    Et.addcmul_(Jp[1, :, None], WJ[1, None, 4:])
+
+    # held points get an identity block and are not eliminated (their step is exactly 0)
+    eye3 = torch.eye(3, dtype=J.dtype, device=J.device)
+    Hd = Hpp + torch.diag_embed(mu * torch.diagonal(Hpp, dim1=-2, dim2=-1).clamp(1e-6, 1e32))
+    # Hd = L L^T: with G = L^-1 E^T per observation (3, c, O), the point terms of the reduced
+    # system E Hd^-1 E^T are G_a^T G_b (one factor for both sides of every product)
+    Linv = _cholesky_inverse_factor3(torch.where(prob.pt_free[:, None, None], Hd, eye3)) * ptf[:, None, None]
+    Hinv = Linv.transpose(1, 2) @ Linv
+    Linv_o = _per_obs(Linv, prob.pt).reshape(3, 3, O)
+    G = Linv_o[:, 0, None] * Et[0]
+    G.addcmul_(Linv_o[:, 1, None], Et[1]).addcmul_(Linv_o[:, 2, None], Et[2])
+
+    # each image's own block (its observations are contiguous):
+    # D1 = J_c^T W [r, J_c] (the gradient and the camera Hessian), D2 = sum_o G_o^T G_o, and
+    # Fg = sum_o G_o^T L^-1 g_p = E Hd^-1 g_p, the point part of the reduced right-hand side
+    D1 = _zeros(N, c, 1 + c, like=J)
+    D2 = _zeros(N, c, c, like=J)
+    Fg3 = _zeros(N, 3, c, 1, like=J)
+    WJc1 = WJ[:, 3:]
+    q_o = _per_obs((Linv @ gp[..., None])[..., 0], prob.pt)[:, :, None]  # (3, O, 1)  L^-1 g_p
+    dense = prob.dense_chunks is not None  # the dense chunks hold the own G^T G terms as well
+    for i, (s, e) in enumerate(prob.img_slices):
+        d1 = D1[i]
+        d1.addmm_(Jc[0, :, s:e], WJc1[0, :, s:e].T).addmm_(Jc[1, :, s:e], WJc1[1, :, s:e].T)
+        torch.matmul(G[:, :, s:e], q_o[:, s:e], out=Fg3[i])
+        if not dense:
+            d2 = D2[i]
+            d2.addmm_(G[0, :, s:e], G[0, :, s:e].T).addmm_(G[1, :, s:e], G[1, :, s:e].T)
+            d2.addmm_(G[2, :, s:e], G[2, :, s:e].T)
+    g_img, H_img = D1[:, :, 0], D1[:, :, 1:]
+    diag_img = torch.diagonal(H_img, dim1=-2, dim2=-1)
     if prob.fold:
-        diag_c = _zeros(n, like=Jr).index_add_(0, prob.vmap, DG[:, :c].reshape(-1))
-        g_c = _zeros(n, like=Jr).index_add_(0, prob.vmap, DG[:, c:].reshape(-1))
+        diag_c = _zeros(n, like=J).index_add_(0, prob.vmap, diag_img.reshape(-1))
+        g_c = _zeros(n, like=J).index_add_(0, prob.vmap, g_img.reshape(-1))
     else:
-        diag_c, g_c = DG[:, :c].reshape(-1), DG[:, c:].reshape(-1)
+        diag_c, g_c = diag_img.reshape(-1), g_img.reshape(-1)
     # gradients of held parameters are zeroed, so the gradient test and the step ignore them
     gmax = torch.maximum((g_c * fm).abs().max(), gp.abs().max())
 
-    # held points get an identity block and are not eliminated (their step is exactly 0)
-    eye3 = torch.eye(3, dtype=Jr.dtype, device=Jr.device)
-    Hd = Hpp + torch.diag_embed(mu * torch.diagonal(Hpp, dim1=-2, dim2=-1).clamp(1e-6, 1e32))
-    Hinv = _inv3(torch.where(prob.pt_free[:, None, None], Hd, eye3)) * ptf[:, None, None]
-
     # reduced camera system  S = H_cc - E Hpp^-1 E^T,  rhs = b_c - E Hpp^-1 b_p  over the virtual
-    # variables, in (N * N, c, c) image blocks; F^T = Hpp^-1 E^T, padded with a zero row
-    F_pad = torch.empty(O + 1, 3, c, dtype=Jr.dtype, device=Jr.device)
-    F_pad[O] = 0.0
-    torch.matmul(_take(Hinv.transpose(1, 2), prob.pt), Et, out=F_pad[:O])
-    own = []
-    for s, e in prob.img_slices:  # own blocks of each image (its observations are contiguous)
-        D = Jr[s:e, :, 4:].reshape(-1, c).T @ WJr[s:e, :, 3:].reshape(-1, c + 1)  # [g, J_c^T W J_c]
-        D[:, 1:].addmm_(F_pad[s:e].reshape(-1, c).T, E_pad[s:e].reshape(-1, c), alpha=-1.0)
-        own.append(D)
-    D = torch.stack(own)  # (N, c, 1 + c)
-    Fg = prob.by_image @ (F_pad[:O] * _take(gp, prob.pt)[:, :, None]).sum(1)  # (N, c) sum of E Hpp^-1 g_p
-    rhs = (Fg - D[:, :, 0]).reshape(-1)
-    S_blocks = _zeros(N * N, c, c, like=Jr)
-    S_blocks[torch.arange(N, device=Jr.device) * (N + 1)] = D[:, :, 1:]
-    for key_ij, key_ji, ia, ib in prob.pp_buckets:  # blocks of image pairs: - sum F_a E_b^T
+    # variables, in (N * N, c, c) image blocks
+    rhs = (Fg3.sum(1)[:, :, 0] - g_img).reshape(-1)
+    S_blocks = _zeros(N * N, c, c, like=J)
+    S_blocks[torch.arange(N, device=J.device) * (N + 1)] = H_img - D2
+    if dense:  # - sum over each chunk's points of G_a^T G_b for all its image pairs: one GEMM
+        buf = prob.dense_buffer
+        buf.index_copy_(0, prob.dense_rows, G.permute(2, 0, 1).reshape(3 * O, c))
+        for r0, k3, w, keys in prob.dense_chunks:
+            Gd = buf[r0 : r0 + k3 * w].view(k3, w * c)
+            M = Gd.T @ Gd
+            S_blocks.index_add_(
+                0, keys, M.view(w, c, w, c).permute(0, 2, 1, 3).reshape(w * w, c, c), alpha=-1.0
+            )
+    if prob.pp_buckets:  # blocks of image pairs: - sum G_a^T G_b, gathered per observation pair
+        G_pad = _zeros(O + 1, 3, c, like=J)
+        G_pad[:O] = G.permute(2, 0, 1)
+    for key_ij, key_ji, ia, ib in prob.pp_buckets:
         u, m = ia.shape
-        B = _take(F_pad, ia).reshape(u, 3 * m, c).transpose(1, 2) @ _take(E_pad, ib).reshape(u, 3 * m, c)
+        B = _take(G_pad, ia).reshape(u, 3 * m, c).transpose(1, 2) @ _take(G_pad, ib).reshape(u, 3 * m, c)
         S_blocks.index_add_(0, key_ij, B, alpha=-1.0)
         S_blocks.index_add_(0, key_ji, B.transpose(1, 2), alpha=-1.0)
-    S = S_blocks.reshape(N, N, c, c).permute(0, 2, 1, 3).reshape(N * c, N * c)
+    S = _fold_blocks(prob, S_blocks)
     if prob.fold:
-        S = _zeros(n, N * c, like=Jr).index_add_(0, prob.vmap, S)
-        S = _zeros(n, n, like=Jr).index_add_(1, prob.vmap, S)
-        rhs = _zeros(n, like=Jr).index_add_(0, prob.vmap, rhs)
+        rhs = _zeros(n, like=J).index_add_(0, prob.vmap, rhs)
     # LM damping on the diagonal: mu * clamp(diag(J^T W J), 1e-6, 1e32), as Ceres does
-    S = S + torch.diag(mu * diag_c.clamp(1e-6, 1e32))
-
+    S.diagonal().add_(mu * diag_c.clamp(1e-6, 1e32))
     # held camera-side parameters: zero row and column, unit diagonal -> exactly zero step
-    S = 0.5 * (S + S.T) * fm[:, None] * fm[None, :] + torch.diag(1.0 - fm)
-    L, info = torch.linalg.cholesky_ex(S)
+    S.index_fill_(0, prob.held, 0.0).index_fill_(1, prob.held, 0.0)
+    S[prob.held, prob.held] = 1.0
+    L, info = torch.linalg.cholesky_ex(S)  # reads the lower triangle only
     dc = torch.cholesky_solve((rhs * fm)[:, None], L)[:, 0] * fm
     d_pose = dc[: 6 * N].reshape(N, 6)
     d_intr = dc[6 * N :].reshape(C, k)
-    # back-substitution: d_p = Hpp^-1 (b_p - E^T d_c), b_p = -g_p
-    dc_o = _take((dc[prob.vmap] if prob.fold else dc).reshape(N, c), prob.img)  # (O, c)
-    Etd = (Et * dc_o[:, None, :]).sum(-1)  # (O, 3)
-    d_pt = (Hinv @ (-gp - prob.by_point @ Etd)[..., None])[..., 0]
+    # back-substitution: d_p = Hpp^-1 (b_p - E^T d_c), b_p = -g_p; E^T d_c per image's observations
+    dc_img = (dc[prob.vmap] if prob.fold else dc).reshape(N, c)
+    Etd = _zeros(3, O, like=J)
+    for i, (s, e) in enumerate(prob.img_slices):
+        torch.matmul(dc_img[i], Et[:, :, s:e], out=Etd[:, s:e])
+    d_pt = (Hinv @ (-gp - _sum_by(prob.by_point, Etd))[..., None])[..., 0]
 
-    # model decrease of the undamped quadratic: -(J d)^T W r - 0.5 (J d)^T W (J d)
-    Jd = (J_pt * _take(d_pt, prob.pt)[:, None, :]).sum(-1) + (J_c * dc_o[:, None, :]).sum(-1)  # (O, 2)
-    model_decrease = -(Jd * Wr).sum() - 0.5 * (wr[:, None] * Jd * Jd).sum()
+    # model decrease of the undamped quadratic, -g^T d - 0.5 d^T H d; the step solves the damped
+    # system (H + D) d = -g exactly (Schur complement and back-substitution), so it equals
+    # 0.5 (d^T D d - g^T d) with D the diagonal damping of cameras and points (no per-observation pass)
+    D_c = mu * diag_c.clamp(1e-6, 1e32)
+    D_p = mu * torch.diagonal(Hpp, dim1=-2, dim2=-1).clamp(1e-6, 1e32)
+    dDd = (D_c * dc * dc).sum() + (D_p * d_pt * d_pt).sum()
+    gd = (g_c * dc).sum() + (gp * d_pt).sum()
+    model_decrease = 0.5 * (dDd - gd)
     ok = (info == 0) & torch.isfinite(dc).all() & torch.isfinite(d_pt).all()
     return d_pose, d_intr, d_pt, gmax, model_decrease, ok
+
+
+def _fold_blocks(prob: _Problem, S_blocks: torch.Tensor) -> torch.Tensor:
+    """The (n, n) reduced camera system over the true variables ``[poses (6 N), intrinsics (k C)]``
+    from its (N * N, c, c) image blocks over the virtual variables (block i * N + j couples images
+    i and j): pose blocks are placed, intrinsic rows and columns are summed over the images of
+    each camera."""
+    N, C, k = prob.N, prob.C, prob.A.shape[0]
+    c = 6 + k
+    Sb = S_blocks.view(N, N, c, c)
+    S = _zeros(6 * N + k * C, 6 * N + k * C, like=S_blocks)
+    S[: 6 * N, : 6 * N] = Sb[:, :, :6, :6].permute(0, 2, 1, 3).reshape(6 * N, 6 * N)
+    if k:
+        cam = prob.cam_of_img
+        rows = _zeros(C, N, k, 6, like=S).index_add_(0, cam, Sb[:, :, 6:, :6])  # (camera, image, k, 6)
+        S[6 * N :, : 6 * N] = rows.permute(0, 2, 1, 3).reshape(C * k, 6 * N)
+        S[: 6 * N, 6 * N :] = S[6 * N :, : 6 * N].T
+        ii = _zeros(C, N, k, k, like=S).index_add_(0, cam, Sb[:, :, 6:, 6:])
+        ii = _zeros(C, C, k, k, like=S).index_add_(1, cam, ii)
+        S[6 * N :, 6 * N :] = ii.permute(0, 2, 1, 3).reshape(C * k, C * k)
+    return S
 
 
 def _apply(prob: _Problem, R, t, params, X, d_pose, d_intr, d_pt):
@@ -677,8 +856,8 @@ def _bundle_adjust(poses, cameras, camera_of_image, points, tracks, config, dtyp
         return BAResult(poses, cameras, np.array(points, np.float64), 0.0, 0.0, 0, residuals, True)
 
     check_every = config.check_every or (1 if device.type == "cpu" else 10)
-    Jr = _linearise(prob, R, t, params, X)
-    cost, wr = _cost(prob, Jr[:, :, 3], config)
+    Jr = _project(prob, R, t, params, X, jacobians=True)
+    cost, wr = _cost(prob, Jr[:, 3], config)
     initial_cost = cost
     radius = torch.tensor(config.initial_trust_radius, dtype=dtype, device=device)
     factor = torch.tensor(2.0, dtype=dtype, device=device)
@@ -710,13 +889,13 @@ def _bundle_adjust(poses, cameras, camera_of_image, points, tracks, config, dtyp
         # re-linearise at the new point; on the CPU, where reading a flag costs nothing, skip it
         # after a rejected step (the state did not change)
         if it + 1 < config.max_iterations and (device.type != "cpu" or bool(accept)):
-            Jr = _linearise(prob, R, t, params, X)
-            _, wr = _cost(prob, Jr[:, :, 3], config)
+            Jr = _project(prob, R, t, params, X, jacobians=True)
+            _, wr = _cost(prob, Jr[:, 3], config)
         if (it + 1) % check_every == 0 and bool(done):
             break
 
     r = _residuals(prob, R, t, params, X, jacobians=False)
-    residuals[obs] = r.double().cpu().numpy()
+    residuals[obs] = r.T.double().cpu().numpy()
     R_out, t_out = np.array(poses.R, np.float64), np.array(poses.t, np.float64)
     R_out[images], t_out[images] = R.double().cpu().numpy(), t.double().cpu().numpy()
     cam_params = np.array(cameras.params, np.float64)

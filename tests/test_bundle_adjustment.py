@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 import torch
 
+import glob3r_ns.bundle_adjustment as ba_module
 from glob3r_ns.bundle_adjustment import (
     BAConfig,
     _build_problem,
@@ -206,9 +207,10 @@ def test_fused_jacobians_match_projection_jacobians(model):
     Jr = _residuals(prob, R, t, p, Xt, jacobians=True)
     uv, J_rot, J_t, J8, J_pt = project_with_jacobians(R[prob.img], t[prob.img], p[prob.cam], Xt[prob.pt])
     k = prob.A.shape[0]
-    assert Jr.shape == (sc.tracks.num_observations, 2, 3 + 1 + 6 + k)
-    ref = torch.cat([J_pt, (uv - prob.uv)[..., None], J_rot, J_t, J8 @ prob.A.T], -1)
-    np.testing.assert_allclose(Jr.numpy(), ref.numpy(), rtol=1e-12, atol=1e-9)
+    # the solver keeps observations last: (2 pixel rows, 4 + c columns, O)
+    assert Jr.shape == (2, 3 + 1 + 6 + k, sc.tracks.num_observations)
+    ref = torch.cat([J_pt, (uv - prob.uv.T)[..., None], J_rot, J_t, J8 @ prob.A.T], -1)
+    np.testing.assert_allclose(Jr.permute(2, 0, 1).numpy(), ref.numpy(), rtol=1e-12, atol=1e-9)
     # solver order is a permutation of the input observations
     np.testing.assert_array_equal(np.sort(obs), np.arange(sc.tracks.num_observations))
     np.testing.assert_array_equal(prob.pt.numpy(), sc.tracks.point_ids[obs])
@@ -228,8 +230,29 @@ def test_thread_count_is_restored(scene):
     assert abs(one.final_cost / kept.final_cost - 1) < 1e-9
 
 
-@pytest.mark.parametrize("model", [CameraModel.SIMPLE_RADIAL, CameraModel.OPENCV])
-def test_schur_step_matches_dense_normal_equations(model):
+@pytest.mark.parametrize(
+    "model, assembly",
+    [
+        (CameraModel.SIMPLE_RADIAL, "auto"),
+        (CameraModel.OPENCV, "auto"),
+        (CameraModel.SIMPLE_RADIAL, "pairs"),
+        (CameraModel.OPENCV, "pairs"),
+        (CameraModel.OPENCV, "chunks"),
+    ],
+)
+def test_schur_step_matches_dense_normal_equations(model, assembly, monkeypatch):
+    # the point part of the reduced system is assembled per observation pair or in dense chunks of
+    # points (one chunk per first image here), whichever the cost model picks; each must give the step
+    if assembly == "pairs":
+        monkeypatch.setattr(ba_module, "_plan_dense_chunks", lambda img, pt, N, c: None)
+    elif assembly == "chunks":
+
+        def per_first_image(img, pt, N, c):
+            first = np.full(pt.max() + 1, N)
+            np.minimum.at(first, pt, img)
+            return first
+
+        monkeypatch.setattr(ba_module, "_plan_dense_chunks", per_first_image)
     sc = make_scene(5, 8, views_per_point=4, k1=-0.05, model=model, seed=2)
     poses, cameras, X = perturb(sc)
     # two cameras, so that the intrinsics couple across cameras as well
@@ -238,14 +261,19 @@ def test_schur_step_matches_dense_normal_equations(model):
     cfg = BAConfig(loss="cauchy", refine_principal_point=True)
     dev, dt = torch.device("cpu"), torch.float64
     prob, _, images, cams = _build_problem(poses, cameras, cam_of_image, sc.tracks, cfg, dev, dt)
+    if assembly == "pairs":
+        assert prob.dense_chunks is None and prob.pp_buckets
+    if assembly == "chunks":
+        assert prob.dense_chunks is not None and len(prob.dense_chunks) > 1 and not prob.pp_buckets
     args = [torch.tensor(a) for a in (poses.R[images], poses.t[images], cameras.params[cams], X)]
-    Jr = _residuals(prob, *args, jacobians=True)  # (O, 2, [point 3, residual, pose 6, intrinsics k])
+    Jr = _residuals(prob, *args, jacobians=True)  # (2, [point 3, residual, pose 6, intrinsics k], O)
     k = prob.A.shape[0]
-    r, J_pt, J_pose, J_intr = Jr[:, :, 3], Jr[:, :, :3], Jr[:, :, 4:10], Jr[:, :, 10 : 10 + k]
-    np.testing.assert_allclose(r.numpy(), _residuals(prob, *args, jacobians=False).numpy(), atol=1e-12)
-    _, wr = _cost(prob, r, cfg)
+    np.testing.assert_allclose(Jr[:, 3].numpy(), _residuals(prob, *args, jacobians=False).numpy(), atol=1e-12)
+    _, wr = _cost(prob, Jr[:, 3], cfg)
     mu = torch.tensor(1e-3, dtype=dt)
     d_pose, d_intr, d_pt, gmax, model_dec, ok = _solve_step(prob, Jr, wr, mu)
+    Jo = Jr.permute(2, 0, 1)  # (O, 2, 4 + c) for the reference below
+    r, J_pt, J_pose, J_intr = Jo[:, :, 3], Jo[:, :, :3], Jo[:, :, 4:10], Jo[:, :, 10 : 10 + k]
     assert bool(ok)
 
     # plain reference: the full dense Jacobian and damped normal equations
