@@ -331,46 +331,75 @@ _T_GATHER, _T_SCATTER, _T_FLOP, _T_CALL = 5e-9, 8e-9, 1.0 / 57e9, 1.5e-5
 _DENSE_MAX = 2**25  # entries of each dense chunk buffer (256 MiB in float64)
 
 
+def _greedy_chunks(masks: list[int], order: np.ndarray, P: int, width: int) -> np.ndarray:
+    """(P,) chunk of every point: points taken in ``order`` join the current chunk while the
+    chunk's images (the union of the points' image bit masks ``masks``, in that order) stay at
+    most ``width``."""
+    ids = np.empty(order.shape[0], np.int64)
+    cur, q = 0, 0
+    for i, m in enumerate(masks):
+        u = cur | m
+        if cur and u.bit_count() > width:
+            q, u = q + 1, m
+        cur, ids[i] = u, q
+    chunk = np.zeros(P, np.int64)
+    chunk[order] = ids
+    return chunk
+
+
 def _plan_dense_chunks(img: np.ndarray, pt: np.ndarray, N: int, c: int) -> np.ndarray | None:
     """(P,) chunk of every point for the dense Schur assembly, or None when the per-pair products
     are cheaper (by the cost model above).
 
-    img, pt: (O,) image and point of each observation, sorted by image. A chunk holds the points
-    whose first image lies in ``[j s, (j + 1) s)``; its dense matrix has 3 rows per point and ``c``
-    columns per image that its observations touch, so for ordered images (each point seen by a few
-    neighbouring views) ``s`` a few views wide gives small dense products, and one chunk with every
-    image suits small problems. Tries ``s = 1, 2, 4, ...`` up to N."""
+    img, pt: (O,) image and point of each observation, sorted by image. A chunk's dense matrix has
+    3 rows per point and ``c`` columns per image that its points are seen in, and costs
+    ``2 (w c)^2 3 K`` flops, so chunks should hold points seen in the same few images: points are
+    ordered by (first, last) image and cut greedily whenever a chunk would span more than ``width``
+    images. Ordered images (each point seen by a few neighbouring views) give narrow chunks; one
+    chunk with every image suits small problems. Tries widths of 1.5, 2 and 3 track lengths and N."""
     O = img.shape[0]
-    used, first_obs, m = np.unique(pt, return_index=True, return_counts=True)
-    first = np.zeros(int(pt.max()) + 1 if O else 0, np.int64)
-    first[used] = img[first_obs]  # observations are sorted by image: the first one is the lowest
+    P = int(pt.max()) + 1
+    by_pt = np.argsort(pt, kind="stable")  # by point, then image (observations are sorted by image)
+    used, starts, m = np.unique(pt[by_pt], return_index=True, return_counts=True)
+    img_p = img[by_pt]
+    first, last = img_p[starts], np.maximum.reduceat(img_p, starts)
+    order = np.lexsort((last, first))
+    # each point's images as a bit mask (a point has at most one observation per image, so the sum
+    # of distinct powers of two is their union), 64 images per word
+    words = [
+        np.add.reduceat(
+            np.where(img_p >> 6 == q, np.left_shift(np.uint64(1), (img_p & 63).astype(np.uint64)), 0), starts
+        )
+        for q in range((N + 63) // 64)
+    ]
+    masks_w = np.stack(words, 1).astype(np.uint64)[order]
+    masks = [int.from_bytes(row.tobytes(), "little") for row in masks_w]
+    order = used[order]
     pairs = float((m * (m - 1) // 2).sum())
     best_time = 1.3 * pairs * 6 * c * _T_GATHER + 3 * c * O * _T_GATHER + 3 * N * _T_CALL
     best = None
-    s = 1
-    while True:
-        chunk_of_point = first // s
+    track = int(np.median(m))
+    for width in sorted({min(N, int(f * track)) for f in (1.5, 2, 3)} | {N}):
+        chunk_of_point = _greedy_chunks(masks, order, P, width)
         keys = np.unique(chunk_of_point[pt] * N + img)  # (chunk, image) pairs present
         w = np.bincount(keys // N)
         K = np.bincount(chunk_of_point[used], minlength=w.shape[0])
-        live = K > 0
         size = int((3 * K * w * c).sum())
-        t = float((2.0 * (w[live] * c) ** 2 * 3 * K[live]).sum()) * _T_FLOP
-        t += 3 * live.sum() * _T_CALL + 3 * c * O * _T_SCATTER
+        t = float((2.0 * (w * c) ** 2 * 3 * K).sum()) * _T_FLOP
+        t += 3 * w.shape[0] * _T_CALL + 3 * c * O * _T_SCATTER
         if size <= _DENSE_MAX and t < best_time:
             best_time, best = t, chunk_of_point
-        if s >= N:
-            return best
-        s *= 2
+    return best
 
 
-def _dense_chunks(img: np.ndarray, pt: np.ndarray, chunk_of_point: np.ndarray, N: int):
+def _dense_chunks(img: np.ndarray, pt: np.ndarray, chunk_of_point: np.ndarray, N: int, c: int):
     """Index structures of the dense Schur assembly for a chunking of the points.
 
     Every chunk's dense (3 K, w c) matrix (rows: its points x 3, columns: its images x c) is stored
     as 3 K w consecutive rows of c values in one (num_rows, c) buffer. Returns (rows (3 O,) int64,
-    num_rows, chunks): ``rows[3 o + k]`` is the buffer row of row k of observation o's (3, c)
-    block; chunks are (first row, 3 K, w, block keys (w * w,) = image_a * N + image_b)."""
+    num_rows, chunks, targets): ``rows[3 o + k]`` is the buffer row of row k of observation o's
+    (3, c) block; chunks are (first row, 3 K, w, m0): the chunk's (w c, w c) product is stored at
+    ``m0`` of one flat output, whose entries ``targets`` places in the (N, c, N, c) virtual system."""
     ch = chunk_of_point[pt]  # (O,)
     keys = np.unique(ch * N + img)
     kc = keys // N
@@ -389,13 +418,14 @@ def _dense_chunks(img: np.ndarray, pt: np.ndarray, chunk_of_point: np.ndarray, N
     rows = (
         offsets[j][:, None] + (rank[pt][:, None] * 3 + np.arange(3)) * w[j][:, None] + li[:, None]
     )  # (O, 3)
-    chunks = []
+    chunks, targets, m0 = [], [], 0
     for q in range(chunk_ids.shape[0]):
         images = keys[starts[q] : starts[q] + w[q]] % N
-        chunks.append(
-            (int(offsets[q]), int(3 * K[q]), int(w[q]), (images[:, None] * N + images[None, :]).ravel())
-        )
-    return rows.reshape(-1), int(offsets[-1]), chunks
+        var = (images[:, None] * c + np.arange(c)).ravel()  # (w c,) virtual variables of the chunk
+        targets.append((var[:, None] * (N * c) + var[None, :]).ravel())
+        chunks.append((int(offsets[q]), int(3 * K[q]), int(w[q]), m0))
+        m0 += var.shape[0] ** 2
+    return rows.reshape(-1), int(offsets[-1]), chunks, np.concatenate(targets)
 
 
 @dataclass
@@ -427,16 +457,19 @@ class _Problem:
     held: torch.Tensor  # indices of the held true camera-side variables (pose_free / intr_free False)
     img_slices: list[tuple[int, int]]  # (N,) [start, end) of each image's observations
     # pairs of observations of one point in two images (oriented img[a] <= img[b]), in buckets of
-    # image-pair blocks of similar size: (block index i * N + j (u,), block index j * N + i (u,),
-    # first observations (u, m), second observations (u, m)), padded with O
+    # image-pair blocks of similar size: (first images i (u,), second images j (u,), first
+    # observations (u, m), second observations (u, m)), padded with O
     pp_buckets: list[tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]]
     # or, when cheaper (``_plan_dense_chunks``), dense chunks instead of the pairs (pp_buckets empty):
     # the buffer row (3 O,) of each observation's three G rows (observation-major), the buffer of
-    # all chunks' (3 K, w c) matrices as (rows, c) (zero outside those rows), and per chunk
-    # (first row, 3 K, w, block keys (w * w,))
+    # all chunks' (3 K, w c) matrices as (rows, c) (zero outside those rows), per chunk
+    # (first row, 3 K, w, offset of its (w c)^2 product in dense_out), and where each entry of
+    # dense_out goes in the flattened (N, c, N, c) virtual system
     dense_rows: torch.Tensor | None = None
     dense_buffer: torch.Tensor | None = None
-    dense_chunks: list[tuple[int, int, int, torch.Tensor]] | None = None
+    dense_chunks: list[tuple[int, int, int, int]] | None = None
+    dense_out: torch.Tensor | None = None
+    dense_targets: torch.Tensor | None = None
 
 
 def _segment_matrix(group: np.ndarray, n: int, device: torch.device, dtype: torch.dtype) -> torch.Tensor:
@@ -541,13 +574,15 @@ def _build_problem(
         cam_of_img=T(cam_of_img),
         held=T(np.flatnonzero(~np.r_[pose_free.reshape(-1), intr_free.reshape(-1)])),
         img_slices=[(int(bounds[i]), int(bounds[i + 1])) for i in range(N)],
-        pp_buckets=[(T(bi * N + bj), T(bj * N + bi), T(ia), T(ib)) for bi, bj, ia, ib in pp_buckets],
+        pp_buckets=[(T(bi), T(bj), T(ia), T(ib)) for bi, bj, ia, ib in pp_buckets],
     )
     if chunk_of_point is not None:
-        rows, num_rows, chunks = _dense_chunks(img, pt, chunk_of_point, N)
+        rows, num_rows, chunks, targets = _dense_chunks(img, pt, chunk_of_point, N, c)
         prob.dense_rows = T(rows)
         prob.dense_buffer = torch.zeros(num_rows, c, dtype=dtype, device=device)
-        prob.dense_chunks = [(r0, k3, w, T(keys)) for r0, k3, w, keys in chunks]
+        prob.dense_chunks = chunks
+        prob.dense_out = torch.empty(targets.shape[0], dtype=dtype, device=device)  # overwritten
+        prob.dense_targets = T(targets)
     return prob, obs, images, cams
 
 
@@ -724,28 +759,28 @@ def _solve_step(prob: _Problem, J: torch.Tensor, wr: torch.Tensor, mu: torch.Ten
     gmax = torch.maximum((g_c * fm).abs().max(), gp.abs().max())
 
     # reduced camera system  S = H_cc - E Hpp^-1 E^T,  rhs = b_c - E Hpp^-1 b_p  over the virtual
-    # variables, in (N * N, c, c) image blocks
+    # variables (N, c, N, c); Sb is its (N, N, c, c) view of image blocks (i, j)
     rhs = (Fg3.sum(1)[:, :, 0] - g_img).reshape(-1)
-    S_blocks = _zeros(N * N, c, c, like=J)
-    S_blocks[torch.arange(N, device=J.device) * (N + 1)] = H_img - D2
-    if dense:  # - sum over each chunk's points of G_a^T G_b for all its image pairs: one GEMM
-        buf = prob.dense_buffer
+    S4 = _zeros(N, c, N, c, like=J)
+    Sb = S4.permute(0, 2, 1, 3)
+    images = torch.arange(N, device=J.device)
+    Sb[images, images] = H_img - D2
+    if dense:  # - sum over each chunk's points of G_a^T G_b for all its image pairs: one GEMM each
+        buf, out = prob.dense_buffer, prob.dense_out
         buf.index_copy_(0, prob.dense_rows, G.permute(2, 0, 1).reshape(3 * O, c))
-        for r0, k3, w, keys in prob.dense_chunks:
+        for r0, k3, w, m0 in prob.dense_chunks:
             Gd = buf[r0 : r0 + k3 * w].view(k3, w * c)
-            M = Gd.T @ Gd
-            S_blocks.index_add_(
-                0, keys, M.view(w, c, w, c).permute(0, 2, 1, 3).reshape(w * w, c, c), alpha=-1.0
-            )
+            torch.mm(Gd.T, Gd, out=out[m0 : m0 + (w * c) ** 2].view(w * c, w * c))
+        S4.view(-1).index_add_(0, prob.dense_targets, out, alpha=-1.0)
     if prob.pp_buckets:  # blocks of image pairs: - sum G_a^T G_b, gathered per observation pair
         G_pad = _zeros(O + 1, 3, c, like=J)
         G_pad[:O] = G.permute(2, 0, 1)
-    for key_ij, key_ji, ia, ib in prob.pp_buckets:
+    for bi, bj, ia, ib in prob.pp_buckets:
         u, m = ia.shape
         B = _take(G_pad, ia).reshape(u, 3 * m, c).transpose(1, 2) @ _take(G_pad, ib).reshape(u, 3 * m, c)
-        S_blocks.index_add_(0, key_ij, B, alpha=-1.0)
-        S_blocks.index_add_(0, key_ji, B.transpose(1, 2), alpha=-1.0)
-    S = _fold_blocks(prob, S_blocks)
+        Sb.index_put_((bi, bj), -B, accumulate=True)
+        Sb.index_put_((bj, bi), -B.transpose(1, 2), accumulate=True)
+    S = _fold_blocks(prob, Sb)
     if prob.fold:
         rhs = _zeros(n, like=J).index_add_(0, prob.vmap, rhs)
     # LM damping on the diagonal: mu * clamp(diag(J^T W J), 1e-6, 1e32), as Ceres does
@@ -776,15 +811,13 @@ def _solve_step(prob: _Problem, J: torch.Tensor, wr: torch.Tensor, mu: torch.Ten
     return d_pose, d_intr, d_pt, gmax, model_decrease, ok
 
 
-def _fold_blocks(prob: _Problem, S_blocks: torch.Tensor) -> torch.Tensor:
+def _fold_blocks(prob: _Problem, Sb: torch.Tensor) -> torch.Tensor:
     """The (n, n) reduced camera system over the true variables ``[poses (6 N), intrinsics (k C)]``
-    from its (N * N, c, c) image blocks over the virtual variables (block i * N + j couples images
-    i and j): pose blocks are placed, intrinsic rows and columns are summed over the images of
+    from its (N, N, c, c) image blocks over the virtual variables (block (i, j) couples images i
+    and j): pose blocks are placed, intrinsic rows and columns are summed over the images of
     each camera."""
     N, C, k = prob.N, prob.C, prob.A.shape[0]
-    c = 6 + k
-    Sb = S_blocks.view(N, N, c, c)
-    S = _zeros(6 * N + k * C, 6 * N + k * C, like=S_blocks)
+    S = _zeros(6 * N + k * C, 6 * N + k * C, like=Sb)
     S[: 6 * N, : 6 * N] = Sb[:, :, :6, :6].permute(0, 2, 1, 3).reshape(6 * N, 6 * N)
     if k:
         cam = prob.cam_of_img
