@@ -612,9 +612,10 @@ def _project(prob: _Problem, R, t, params, X, jacobians: bool) -> torch.Tensor:
     layout, so that every elementwise operation runs over O contiguous values. The derivatives are
     those of ``project_with_jacobians`` (checked against autograd in the tests)."""
     O = prob.pt.shape[0]
-    Ro = _per_obs(R, prob.img).reshape(3, 3, O)  # Ro[i, j, o] = R[img[o]][i, j]
     Xo = _per_obs(X, prob.pt)  # (3, O)
-    RX = Ro[:, 0] * Xo[0] + Ro[:, 1] * Xo[1] + Ro[:, 2] * Xo[2]
+    RX = torch.empty_like(Xo)
+    for i, (s, e) in enumerate(prob.img_slices):  # each image's observations are contiguous
+        torch.mm(R[i], Xo[:, s:e], out=RX[:, s:e])
     Xc = RX + _per_obs(t, prob.img)
     z = Xc[2]
     z = torch.where(z.abs() < 1e-12, torch.full_like(z, 1e-12), z)
@@ -639,7 +640,9 @@ def _project(prob: _Problem, R, t, params, X, jacobians: bool) -> torch.Tensor:
     J_cam = torch.stack(
         [dxx * fxz, dxy * fxz, -(dxx * x + dxy * y) * fxz, dxy * fyz, dyy * fyz, -(dxy * x + dyy * y) * fyz]
     ).reshape(2, 3, O)  # d pixel / d X_cam (= d pixel / d t)
-    J_pt = J_cam[:, 0, None] * Ro[0] + J_cam[:, 1, None] * Ro[1] + J_cam[:, 2, None] * Ro[2]
+    J_pt = torch.empty_like(J_cam)  # d pixel / d X = J_cam R, per image
+    for i, (s, e) in enumerate(prob.img_slices):
+        torch.matmul(R[i].T, J_cam[:, :, s:e], out=J_pt[:, :, s:e])
     J_rot = torch.linalg.cross(RX.expand(2, 3, O), J_cam, dim=1)  # -(J_cam [R X]_x)
     # d pixel / d OpenCV param m (u row, v row); None is an exact zero
     one = None
@@ -716,20 +719,21 @@ def _solve_step(prob: _Problem, J: torch.Tensor, wr: torch.Tensor, mu: torch.Ten
     T = Jp[0, :, None] * WJ[0, None, :4] + Jp[1, :, None] * WJ[1, None, :4]
     Tp = _sum_by(prob.by_point, T.reshape(12, O)).reshape(P, 3, 4)
     Hpp, gp = Tp[:, :, :3], Tp[:, :, 3] * ptf[:, None]
-    # camera-point coupling E^T = J_pt^T W J_c per observation (3, c, O)
-    Et = Jp[0, :, None] * WJ[0, None, 4:]
-    Et.addcmul_(Jp[1, :, None], WJ[1, None, 4:])
 
     # held points get an identity block and are not eliminated (their step is exactly 0)
     eye3 = torch.eye(3, dtype=J.dtype, device=J.device)
     Hd = Hpp + torch.diag_embed(mu * torch.diagonal(Hpp, dim1=-2, dim2=-1).clamp(1e-6, 1e32))
-    # Hd = L L^T: with G = L^-1 E^T per observation (3, c, O), the point terms of the reduced
-    # system E Hd^-1 E^T are G_a^T G_b (one factor for both sides of every product)
+    # Hd = L L^T: with G = L^-1 E^T per observation (3, c, O), where E^T = J_pt^T W J_c is the
+    # camera-point coupling, the point terms of the reduced system E Hd^-1 E^T are G_a^T G_b (one
+    # factor for both sides of every product); G = (L^-1 J_pt^T) (W J_c), the small factor first
     Linv = _cholesky_inverse_factor3(torch.where(prob.pt_free[:, None, None], Hd, eye3)) * ptf[:, None, None]
     Hinv = Linv.transpose(1, 2) @ Linv
     Linv_o = _per_obs(Linv, prob.pt).reshape(3, 3, O)
-    G = Linv_o[:, 0, None] * Et[0]
-    G.addcmul_(Linv_o[:, 1, None], Et[1]).addcmul_(Linv_o[:, 2, None], Et[2])
+    LJ = (
+        Linv_o[:, 0, None] * Jp[:, 0] + Linv_o[:, 1, None] * Jp[:, 1] + Linv_o[:, 2, None] * Jp[:, 2]
+    )  # (3, 2, O)
+    G = LJ[:, 0, None] * WJ[0, None, 4:]
+    G.addcmul_(LJ[:, 1, None], WJ[1, None, 4:])
 
     # each image's own block (its observations are contiguous):
     # D1 = J_c^T W [r, J_c] (the gradient and the camera Hessian), D2 = sum_o G_o^T G_o, and
@@ -792,11 +796,14 @@ def _solve_step(prob: _Problem, J: torch.Tensor, wr: torch.Tensor, mu: torch.Ten
     dc = torch.cholesky_solve((rhs * fm)[:, None], L)[:, 0] * fm
     d_pose = dc[: 6 * N].reshape(N, 6)
     d_intr = dc[6 * N :].reshape(C, k)
-    # back-substitution: d_p = Hpp^-1 (b_p - E^T d_c), b_p = -g_p; E^T d_c per image's observations
+    # back-substitution: d_p = Hpp^-1 (b_p - E^T d_c), b_p = -g_p, with E^T d_c = J_pt^T W (J_c d_c)
+    # and J_c d_c (2, O) one product per image's observations
     dc_img = (dc[prob.vmap] if prob.fold else dc).reshape(N, c)
-    Etd = _zeros(3, O, like=J)
+    Jcd = _zeros(2, O, like=J)
     for i, (s, e) in enumerate(prob.img_slices):
-        torch.matmul(dc_img[i], Et[:, :, s:e], out=Etd[:, s:e])
+        torch.matmul(dc_img[i], Jc[:, :, s:e], out=Jcd[:, s:e])
+    Jcd *= wr
+    Etd = Jp[0] * Jcd[0] + Jp[1] * Jcd[1]  # (3, O)
     d_pt = (Hinv @ (-gp - _sum_by(prob.by_point, Etd))[..., None])[..., 0]
 
     # model decrease of the undamped quadratic, -g^T d - 0.5 d^T H d; the step solves the damped
