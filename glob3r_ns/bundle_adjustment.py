@@ -25,12 +25,13 @@ single focal length moves ``fx`` and ``fy`` together); points are world coordina
 
 Solver: Ceres' Levenberg-Marquardt trust region (diagonal damping ``diag(J^T J) / radius``,
 clamped to [1e-6, 1e32], radius update by the gain ratio). Each step eliminates the points with
-batched 3x3 inverses and assembles the reduced camera system densely in image blocks over
+closed-form 3x3 Cholesky factors and assembles the reduced camera system densely in image blocks over
 per-image "virtual" camera variables (pose and the image's intrinsics, folded onto the shared
 intrinsics at the end): each image's own block is a few matrix products over its contiguous
-observations, each image pair's block one batched product over the observation pairs that share
-a point; per-point and per-image sums are sparse 0/1 (CSR) matrix products. The system is
-solved by Cholesky (``torch.linalg.cholesky_ex``, no host sync); points are back-substituted.
+observations; the point terms of the image-pair blocks are either one batched product per bucket
+of image pairs over the observation pairs that share a point, or one GEMM per chunk of points
+seen in the same few images (whichever ``_plan_dense_chunks`` estimates cheaper); per-point sums
+are sparse 0/1 (CSR) matrix products. The system is solved by Cholesky (``torch.linalg.cholesky_ex``, no host sync); points are back-substituted.
 The Jacobians and residuals of all observations are one fused (2, 4 + c, O) tensor with the
 observations last ("structure of arrays"): every elementwise product then runs over O contiguous
 values, which on the CPU is 5-15x faster than broadcasting over tiny trailing (2, 3) blocks.
@@ -191,20 +192,6 @@ def _so3_exp(w: torch.Tensor) -> torch.Tensor:
     return eye + a * K + b * (K @ K)
 
 
-def _inv3(M: torch.Tensor) -> torch.Tensor:
-    """Batched inverse of (..., 3, 3) matrices by the adjugate (no pivoting, no sync)."""
-    a, b, c = M[..., 0, 0], M[..., 0, 1], M[..., 0, 2]
-    d, e, f = M[..., 1, 0], M[..., 1, 1], M[..., 1, 2]
-    g, h, i = M[..., 2, 0], M[..., 2, 1], M[..., 2, 2]
-    A, B, C = e * i - f * h, f * g - d * i, d * h - e * g
-    det = a * A + b * B + c * C
-    adj = torch.stack(
-        [A, c * h - b * i, b * f - c * e, B, a * i - c * g, c * d - a * f, C, b * g - a * h, a * e - b * d],
-        -1,
-    ).reshape(M.shape)
-    return adj / det[..., None, None]
-
-
 def _cholesky_inverse_factor3(M: torch.Tensor) -> torch.Tensor:
     """``L^-1`` (..., 3, 3), lower triangular, where ``M = L L^T`` is the Cholesky factorisation of
     symmetric positive definite 3x3 blocks (closed form, no host sync; NaN where M is not positive
@@ -224,55 +211,6 @@ def _cholesky_inverse_factor3(M: torch.Tensor) -> torch.Tensor:
     return torch.stack([i00, z, z, i10, i11, z, i20, i21, i22], -1).reshape(M.shape)
 
 
-def project_with_jacobians(
-    R: torch.Tensor,  # (O, 3, 3) cam_from_world rotation of each observation's image
-    t: torch.Tensor,  # (O, 3)
-    params: torch.Tensor,  # (O, 8) OpenCV intrinsics of each observation's camera
-    X: torch.Tensor,  # (O, 3) world point of each observation
-    jacobians: bool = True,
-):
-    """Pixels (O, 2) and, if asked, the analytic Jacobians of the pixels with respect to the
-    rotation update ``dw`` (O, 2, 3), the translation (O, 2, 3), the 8 intrinsics (O, 2, 8) and
-    the world point (O, 2, 3)."""
-    RX = (R @ X[..., None])[..., 0]
-    Xc = RX + t
-    z = Xc[:, 2]
-    z = torch.where(z.abs() < 1e-12, torch.full_like(z, 1e-12), z)
-    iz = 1.0 / z
-    x, y = Xc[:, 0] * iz, Xc[:, 1] * iz
-    fx, fy, cx, cy, k1, k2, p1, p2 = params.unbind(-1)
-    xx, yy, xy = x * x, y * y, x * y
-    r2 = xx + yy
-    radial = 1.0 + k1 * r2 + k2 * r2 * r2
-    xd = x * radial + 2.0 * p1 * xy + p2 * (r2 + 2.0 * xx)
-    yd = y * radial + p1 * (r2 + 2.0 * yy) + 2.0 * p2 * xy
-    uv = torch.stack([fx * xd + cx, fy * yd + cy], -1)
-    if not jacobians:
-        return uv
-    dr = 2.0 * (k1 + 2.0 * k2 * r2)  # d radial / dx = x * dr
-    dxx = radial + xx * dr + 2.0 * p1 * y + 6.0 * p2 * x
-    dxy = xy * dr + 2.0 * p1 * x + 2.0 * p2 * y  # = d yd / dx as well
-    dyy = radial + yy * dr + 6.0 * p1 * y + 2.0 * p2 * x
-    ju = torch.stack([dxx * iz, dxy * iz, -(dxx * x + dxy * y) * iz], -1) * fx[:, None]
-    jv = torch.stack([dxy * iz, dyy * iz, -(dxy * x + dyy * y) * iz], -1) * fy[:, None]
-    J_cam = torch.stack([ju, jv], -2)  # (O, 2, 3) d uv / d X_cam
-    J_rot = -(J_cam @ _skew(RX))  # X_cam = exp([dw]) R X + t  ->  d X_cam / d dw = -[R X]_x
-    J_pt = J_cam @ R
-    zero, one = torch.zeros_like(x), torch.ones_like(x)
-    J8 = torch.stack(
-        [
-            torch.stack(
-                [xd, zero, one, zero, fx * x * r2, fx * x * r2 * r2, fx * 2 * xy, fx * (r2 + 2 * xx)], -1
-            ),
-            torch.stack(
-                [zero, yd, zero, one, fy * y * r2, fy * y * r2 * r2, fy * (r2 + 2 * yy), fy * 2 * xy], -1
-            ),
-        ],
-        -2,
-    )
-    return uv, J_rot, J_cam, J8, J_pt
-
-
 # --------------------------------------------------------------------------------------------
 # Problem set-up (numpy, once per call)
 
@@ -289,17 +227,6 @@ def _pairs_within_groups(order: np.ndarray, group_of_sorted: np.ndarray) -> tupl
     first_pos = np.repeat(np.arange(n), count)
     within = np.arange(first_pos.shape[0]) - np.repeat(np.cumsum(count) - count, count)
     return order[first_pos], order[first_pos + 1 + within]
-
-
-def _cross_groups(groups_a: np.ndarray, groups_b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """All pairs (a, b) with ``groups_a[a] == groups_b[b]`` (indices into each array)."""
-    order_b = np.argsort(groups_b, kind="stable")
-    gb = groups_b[order_b]
-    lo = np.searchsorted(gb, groups_a, "left")
-    cnt = np.searchsorted(gb, groups_a, "right") - lo
-    a = np.repeat(np.arange(groups_a.shape[0]), cnt)
-    within = np.arange(a.shape[0]) - np.repeat(np.cumsum(cnt) - cnt, cnt)
-    return a, order_b[np.repeat(lo, cnt) + within]
 
 
 def _pair_buckets(a: np.ndarray, b: np.ndarray, key: np.ndarray, N: int, pad: int) -> list[tuple]:
@@ -610,7 +537,7 @@ def _project(prob: _Problem, R, t, params, X, jacobians: bool) -> torch.Tensor:
     for the u and v rows of every observation the columns ``[point (3), residual (1), rotation
     update (3), translation (3), free intrinsics (k)]``. Observation-last ("structure of arrays")
     layout, so that every elementwise operation runs over O contiguous values. The derivatives are
-    those of ``project_with_jacobians`` (checked against autograd in the tests)."""
+    analytic (checked against autograd in the tests)."""
     O = prob.pt.shape[0]
     Xo = _per_obs(X, prob.pt)  # (3, O)
     RX = torch.empty_like(Xo)
@@ -680,11 +607,6 @@ def _project(prob: _Problem, R, t, params, X, jacobians: bool) -> torch.Tensor:
     return torch.cat(parts, 1)
 
 
-def _residuals(prob: _Problem, R, t, params, X, jacobians: bool) -> torch.Tensor:
-    """(2, O) residuals, or with ``jacobians`` the (2, 4 + c, O) tensor of ``_project``."""
-    return _project(prob, R, t, params, X, jacobians)
-
-
 def _cost(prob: _Problem, r: torch.Tensor, config: BAConfig):
     """Cost of the (2, O) residuals and the (O,) IRLS weights ``w rho'``."""
     rho, drho = robust_loss(r[0] * r[0] + r[1] * r[1], config.loss, config.loss_scale_px)
@@ -722,7 +644,9 @@ def _solve_step(prob: _Problem, J: torch.Tensor, wr: torch.Tensor, mu: torch.Ten
 
     # held points get an identity block and are not eliminated (their step is exactly 0)
     eye3 = torch.eye(3, dtype=J.dtype, device=J.device)
-    Hd = Hpp + torch.diag_embed(mu * torch.diagonal(Hpp, dim1=-2, dim2=-1).clamp(1e-6, 1e32))
+    # LM damping of cameras and points: mu * clamp(diag(J^T W J), 1e-6, 1e32), as Ceres does
+    D_p = mu * torch.diagonal(Hpp, dim1=-2, dim2=-1).clamp(1e-6, 1e32)  # (P, 3)
+    Hd = Hpp + torch.diag_embed(D_p)
     # Hd = L L^T: with G = L^-1 E^T per observation (3, c, O), where E^T = J_pt^T W J_c is the
     # camera-point coupling, the point terms of the reduced system E Hd^-1 E^T are G_a^T G_b (one
     # factor for both sides of every product); G = (L^-1 J_pt^T) (W J_c), the small factor first
@@ -788,7 +712,8 @@ def _solve_step(prob: _Problem, J: torch.Tensor, wr: torch.Tensor, mu: torch.Ten
     if prob.fold:
         rhs = _zeros(n, like=J).index_add_(0, prob.vmap, rhs)
     # LM damping on the diagonal: mu * clamp(diag(J^T W J), 1e-6, 1e32), as Ceres does
-    S.diagonal().add_(mu * diag_c.clamp(1e-6, 1e32))
+    D_c = mu * diag_c.clamp(1e-6, 1e32)
+    S.diagonal().add_(D_c)
     # held camera-side parameters: zero row and column, unit diagonal -> exactly zero step
     S.index_fill_(0, prob.held, 0.0).index_fill_(1, prob.held, 0.0)
     S[prob.held, prob.held] = 1.0
@@ -809,8 +734,6 @@ def _solve_step(prob: _Problem, J: torch.Tensor, wr: torch.Tensor, mu: torch.Ten
     # model decrease of the undamped quadratic, -g^T d - 0.5 d^T H d; the step solves the damped
     # system (H + D) d = -g exactly (Schur complement and back-substitution), so it equals
     # 0.5 (d^T D d - g^T d) with D the diagonal damping of cameras and points (no per-observation pass)
-    D_c = mu * diag_c.clamp(1e-6, 1e32)
-    D_p = mu * torch.diagonal(Hpp, dim1=-2, dim2=-1).clamp(1e-6, 1e32)
     dDd = (D_c * dc * dc).sum() + (D_p * d_pt * d_pt).sum()
     gd = (g_c * dc).sum() + (gp * d_pt).sum()
     model_decrease = 0.5 * (dDd - gd)
@@ -912,7 +835,7 @@ def _bundle_adjust(poses, cameras, camera_of_image, points, tracks, config, dtyp
         d_norm = torch.sqrt((d_pose * d_pose).sum() + (d_intr * d_intr).sum() + (d_pt * d_pt).sum())
         step_conv = ok & (d_norm <= ptol * (x_norm + ptol))
         cand = _apply(prob, R, t, params, X, d_pose, d_intr, d_pt)
-        new_cost, _ = _cost(prob, _residuals(prob, *cand, jacobians=False), config)
+        new_cost, _ = _cost(prob, _project(prob, *cand, jacobians=False), config)
         gain = (cost - new_cost) / model_dec
         accept = ok & (model_dec > 0) & torch.isfinite(new_cost) & (gain > 1e-3) & ~done & ~grad_conv
         # trust-region update (Ceres / Nielsen)
@@ -934,7 +857,7 @@ def _bundle_adjust(poses, cameras, camera_of_image, points, tracks, config, dtyp
         if (it + 1) % check_every == 0 and bool(done):
             break
 
-    r = _residuals(prob, R, t, params, X, jacobians=False)
+    r = _project(prob, R, t, params, X, jacobians=False)
     residuals[obs] = r.T.double().cpu().numpy()
     R_out, t_out = np.array(poses.R, np.float64), np.array(poses.t, np.float64)
     R_out[images], t_out[images] = R.double().cpu().numpy(), t.double().cpu().numpy()

@@ -19,10 +19,10 @@ from glob3r_ns.bundle_adjustment import (
     BAConfig,
     _build_problem,
     _cost,
-    _residuals,
+    _project,
+    _skew,
     _solve_step,
     bundle_adjust,
-    project_with_jacobians,
     robust_loss,
 )
 from glob3r_ns.geometry import project, rotation_angle_deg, so3_exp, umeyama
@@ -158,61 +158,67 @@ def scene() -> Scene:
 # references for the fast paths
 
 
-def test_jacobians_match_autograd():
-    rng = np.random.default_rng(0)
-    n = 6
-    R = torch.tensor(so3_exp(rng.normal(0, 0.3, (n, 3))))
-    t = torch.tensor(rng.normal(0, 0.3, (n, 3)))
-    X = torch.tensor(rng.normal(0, 1, (n, 3)) + [0, 0, 5])
-    params = torch.tensor(
-        [[500.0, 480.0, 320.0, 240.0, -0.1, 0.02, 0.003, -0.002]], dtype=torch.float64
-    ).repeat(n, 1)
-    _, J_rot, J_t, J8, J_pt = project_with_jacobians(R, t, params, X)
-
-    def per_obs(f, x):
-        J = torch.autograd.functional.jacobian(lambda v: f(v).sum(0), x)  # (2, n, d): obs are independent
-        return J.permute(1, 0, 2)
-
-    # d/dw exp([w]) at w = 0 is [w]: (I + [w]) R has the same first derivative as exp([w]) R
-    from glob3r_ns.bundle_adjustment import _skew
-
-    eye = torch.eye(3, dtype=torch.float64)
-    w0 = torch.zeros(n, 3, dtype=torch.float64)
-    ref = {
-        "rot": per_obs(lambda w: project_with_jacobians((eye + _skew(w)) @ R, t, params, X, False), w0),
-        "t": per_obs(lambda v: project_with_jacobians(R, v, params, X, False), t),
-        "intr": per_obs(lambda p: project_with_jacobians(R, t, p, X, False), params),
-        "pt": per_obs(lambda v: project_with_jacobians(R, t, params, v, False), X),
-    }
-    for name, J in (("rot", J_rot), ("t", J_t), ("intr", J8), ("pt", J_pt)):
-        np.testing.assert_allclose(J.numpy(), ref[name].numpy(), rtol=1e-9, atol=1e-7, err_msg=name)
-    # and the projection itself against the numpy reference
-    uv = project_with_jacobians(R, t, params, X, False).numpy()
-    Xc = np.einsum("nij,nj->ni", R.numpy(), X.numpy()) + t.numpy()
-    np.testing.assert_allclose(uv, project(Xc, params[0].numpy()), rtol=0, atol=1e-9)
+def _reference_pixels(R, t, params, X):
+    """Plain (O, 2) projection of (O,)-indexed inputs: a reference autograd can differentiate."""
+    Xc = (R @ X[..., None])[..., 0] + t
+    x, y = Xc[:, 0] / Xc[:, 2], Xc[:, 1] / Xc[:, 2]
+    fx, fy, cx, cy, k1, k2, p1, p2 = params.unbind(-1)
+    r2 = x * x + y * y
+    radial = 1.0 + k1 * r2 + k2 * r2 * r2
+    xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
+    yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
+    return torch.stack([fx * xd + cx, fy * yd + cy], -1)
 
 
 @pytest.mark.parametrize("model", [CameraModel.SIMPLE_RADIAL, CameraModel.OPENCV])
-def test_fused_jacobians_match_projection_jacobians(model):
-    # the solver's fused (O, 2, c + 4) tensor against project_with_jacobians (checked by autograd
-    # above) mapped onto the free intrinsics, principal point included
+def test_fused_jacobians_match_autograd(model):
+    # the solver's fused (2, 4 + c, O) tensor against autograd of a plain projection, mapped onto
+    # the free intrinsics (principal point included); the projection against numpy's reference
     sc = make_scene(4, 6, views_per_point=3, k1=-0.05, model=model, seed=3)
     poses, cameras, X = perturb(sc)
+    if model == CameraModel.OPENCV:  # non-zero k2, p1, p2 so that every distortion term is exercised
+        params = cameras.params.copy()
+        params[:, 5:8] = [0.02, 0.003, -0.002]
+        cameras = Cameras(params, cameras.sizes, model)
     cfg = BAConfig(refine_principal_point=True)
     prob, obs, images, cams = _build_problem(
         poses, cameras, sc.camera_of_image, sc.tracks, cfg, torch.device("cpu"), torch.float64
     )
     R, t, p = (torch.tensor(a) for a in (poses.R[images], poses.t[images], cameras.params[cams]))
     Xt = torch.tensor(X)
-    Jr = _residuals(prob, R, t, p, Xt, jacobians=True)
-    uv, J_rot, J_t, J8, J_pt = project_with_jacobians(R[prob.img], t[prob.img], p[prob.cam], Xt[prob.pt])
+    Jr = _project(prob, R, t, p, Xt, jacobians=True)
     k = prob.A.shape[0]
+    O = sc.tracks.num_observations
     # the solver keeps observations last: (2 pixel rows, 4 + c columns, O)
-    assert Jr.shape == (2, 3 + 1 + 6 + k, sc.tracks.num_observations)
-    ref = torch.cat([J_pt, (uv - prob.uv.T)[..., None], J_rot, J_t, J8 @ prob.A.T], -1)
-    np.testing.assert_allclose(Jr.permute(2, 0, 1).numpy(), ref.numpy(), rtol=1e-12, atol=1e-9)
+    assert Jr.shape == (2, 3 + 1 + 6 + k, O)
+    Ro, to, po, Xo = R[prob.img], t[prob.img], p[prob.cam], Xt[prob.pt]
+
+    def per_obs(f, x):
+        J = torch.autograd.functional.jacobian(lambda v: f(v).sum(0), x)  # (2, O, d): obs are independent
+        return J.permute(1, 0, 2)
+
+    # d/dw exp([w]) at w = 0 is [w]: (I + [w]) R has the same first derivative as exp([w]) R
+    eye = torch.eye(3, dtype=torch.float64)
+    w0 = torch.zeros(O, 3, dtype=torch.float64)
+    uv = _reference_pixels(Ro, to, po, Xo)
+    ref = torch.cat(
+        [
+            per_obs(lambda v: _reference_pixels(Ro, to, po, v), Xo),
+            (uv - prob.uv.T)[..., None],
+            per_obs(lambda w: _reference_pixels((eye + _skew(w)) @ Ro, to, po, Xo), w0),
+            per_obs(lambda v: _reference_pixels(Ro, v, po, Xo), to),
+            per_obs(lambda q: _reference_pixels(Ro, to, q, Xo), po) @ prob.A.T,
+        ],
+        -1,
+    )
+    np.testing.assert_allclose(Jr.permute(2, 0, 1).numpy(), ref.numpy(), rtol=1e-9, atol=1e-7)
+    np.testing.assert_allclose(
+        _project(prob, R, t, p, Xt, jacobians=False).numpy(), Jr[:, 3].numpy(), atol=1e-12
+    )
+    Xc = np.einsum("nij,nj->ni", Ro.numpy(), Xo.numpy()) + to.numpy()
+    np.testing.assert_allclose(uv.numpy(), project(Xc, po[0].numpy()), rtol=0, atol=1e-9)
     # solver order is a permutation of the input observations
-    np.testing.assert_array_equal(np.sort(obs), np.arange(sc.tracks.num_observations))
+    np.testing.assert_array_equal(np.sort(obs), np.arange(O))
     np.testing.assert_array_equal(prob.pt.numpy(), sc.tracks.point_ids[obs])
 
 
@@ -266,9 +272,9 @@ def test_schur_step_matches_dense_normal_equations(model, assembly, monkeypatch)
     if assembly == "chunks":
         assert prob.dense_chunks is not None and len(prob.dense_chunks) > 1 and not prob.pp_buckets
     args = [torch.tensor(a) for a in (poses.R[images], poses.t[images], cameras.params[cams], X)]
-    Jr = _residuals(prob, *args, jacobians=True)  # (2, [point 3, residual, pose 6, intrinsics k], O)
+    Jr = _project(prob, *args, jacobians=True)  # (2, [point 3, residual, pose 6, intrinsics k], O)
     k = prob.A.shape[0]
-    np.testing.assert_allclose(Jr[:, 3].numpy(), _residuals(prob, *args, jacobians=False).numpy(), atol=1e-12)
+    np.testing.assert_allclose(Jr[:, 3].numpy(), _project(prob, *args, jacobians=False).numpy(), atol=1e-12)
     _, wr = _cost(prob, Jr[:, 3], cfg)
     mu = torch.tensor(1e-3, dtype=dt)
     d_pose, d_intr, d_pt, gmax, model_dec, ok = _solve_step(prob, Jr, wr, mu)
