@@ -25,13 +25,15 @@ single focal length moves ``fx`` and ``fy`` together); points are world coordina
 
 Solver: Ceres' Levenberg-Marquardt trust region (diagonal damping ``diag(J^T J) / radius``,
 clamped to [1e-6, 1e32], radius update by the gain ratio). Each step eliminates the points with
-closed-form 3x3 Cholesky factors and assembles the reduced camera system densely in image blocks over
-per-image "virtual" camera variables (pose and the image's intrinsics, folded onto the shared
-intrinsics at the end): each image's own block is a few matrix products over its contiguous
-observations; the point terms of the image-pair blocks are either one batched product per bucket
-of image pairs over the observation pairs that share a point, or one GEMM per chunk of points
-seen in the same few images (whichever ``_plan_dense_chunks`` estimates cheaper); per-point sums
-are sparse 0/1 (CSR) matrix products. The system is solved by Cholesky (``torch.linalg.cholesky_ex``, no host sync); points are back-substituted.
+closed-form 3x3 Cholesky factors and assembles the reduced camera system in image blocks over
+per-image "virtual" camera variables (pose and the image's intrinsics), each block added straight
+into the dense system over the true variables through precomputed flat indices (so the shared
+intrinsics sum over their images with no folding pass): each image's own block is a few matrix
+products over its contiguous observations; the point terms of the image-pair blocks are either one
+batched product per bucket of image pairs over the observation pairs that share a point, or one
+GEMM per chunk of points seen in the same few images (whichever ``_plan_dense_chunks`` estimates
+cheaper); per-point sums are sparse 0/1 (CSR) matrix products. The system is solved by Cholesky
+(``torch.linalg.cholesky_ex``, no host sync); points are back-substituted.
 The Jacobians and residuals of all observations are one fused (2, 4 + c, O) tensor with the
 observations last ("structure of arrays"): every elementwise product then runs over O contiguous
 values, which on the CPU is 5-15x faster than broadcasting over tiny trailing (2, 3) blocks.
@@ -319,14 +321,17 @@ def _plan_dense_chunks(img: np.ndarray, pt: np.ndarray, N: int, c: int) -> np.nd
     return best
 
 
-def _dense_chunks(img: np.ndarray, pt: np.ndarray, chunk_of_point: np.ndarray, N: int, c: int):
+def _dense_chunks(img: np.ndarray, pt: np.ndarray, chunk_of_point: np.ndarray, vmap: np.ndarray, n: int):
     """Index structures of the dense Schur assembly for a chunking of the points.
 
-    Every chunk's dense (3 K, w c) matrix (rows: its points x 3, columns: its images x c) is stored
-    as 3 K w consecutive rows of c values in one (num_rows, c) buffer. Returns (rows (3 O,) int64,
-    num_rows, chunks, targets): ``rows[3 o + k]`` is the buffer row of row k of observation o's
-    (3, c) block; chunks are (first row, 3 K, w, m0): the chunk's (w c, w c) product is stored at
-    ``m0`` of one flat output, whose entries ``targets`` places in the (N, c, N, c) virtual system."""
+    vmap: (N, c) true variable of each image's virtual camera-side variables; n: number of true
+    variables. Every chunk's dense (3 K, w c) matrix (rows: its points x 3, columns: its images x c)
+    is stored as 3 K w consecutive rows of c values in one (num_rows, c) buffer. Returns (rows (3 O,)
+    int64, num_rows, chunks, targets): ``rows[3 o + k]`` is the buffer row of row k of observation
+    o's (3, c) block; chunks are (first row, 3 K, w, m0): the chunk's (w c, w c) product is stored
+    at ``m0`` of one flat output, whose entries ``targets`` adds into the flattened (n, n) system
+    (several entries may add into one, e.g. shared intrinsics)."""
+    N = vmap.shape[0]
     ch = chunk_of_point[pt]  # (O,)
     keys = np.unique(ch * N + img)
     kc = keys // N
@@ -348,8 +353,8 @@ def _dense_chunks(img: np.ndarray, pt: np.ndarray, chunk_of_point: np.ndarray, N
     chunks, targets, m0 = [], [], 0
     for q in range(chunk_ids.shape[0]):
         images = keys[starts[q] : starts[q] + w[q]] % N
-        var = (images[:, None] * c + np.arange(c)).ravel()  # (w c,) virtual variables of the chunk
-        targets.append((var[:, None] * (N * c) + var[None, :]).ravel())
+        var = vmap[images].ravel()  # (w c,) true variable of each column of the chunk
+        targets.append((var[:, None] * n + var[None, :]).ravel())
         chunks.append((int(offsets[q]), int(3 * K[q]), int(w[q]), m0))
         m0 += var.shape[0] ** 2
     return rows.reshape(-1), int(offsets[-1]), chunks, np.concatenate(targets)
@@ -380,18 +385,21 @@ class _Problem:
     by_point: torch.Tensor  # (P, O) sparse CSR 0/1: sums over the observations of each point
     vmap: torch.Tensor  # (N c,) true variable of each virtual camera-side variable
     fold: bool  # vmap is not the identity (intrinsics are refined)
-    cam_of_img: torch.Tensor  # (N,) compact camera of each image
+    own_targets: (
+        torch.Tensor
+    )  # (N c c,) where each entry of an image's own (c, c) block adds in the flat (n, n) system
     held: torch.Tensor  # indices of the held true camera-side variables (pose_free / intr_free False)
     img_slices: list[tuple[int, int]]  # (N,) [start, end) of each image's observations
-    # pairs of observations of one point in two images (oriented img[a] <= img[b]), in buckets of
-    # image-pair blocks of similar size: (first images i (u,), second images j (u,), first
-    # observations (u, m), second observations (u, m)), padded with O
+    # pairs of observations of one point in two images (oriented img[a] < img[b]), in buckets of
+    # image-pair blocks of similar size: (first observations (u, m), second observations (u, m),
+    # padded with O; where the entries of each (u, c, c) block product and of its transpose add in
+    # the flat (n, n) system (u c c,) each)
     pp_buckets: list[tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]]
     # or, when cheaper (``_plan_dense_chunks``), dense chunks instead of the pairs (pp_buckets empty):
     # the buffer row (3 O,) of each observation's three G rows (observation-major), the buffer of
     # all chunks' (3 K, w c) matrices as (rows, c) (zero outside those rows), per chunk
     # (first row, 3 K, w, offset of its (w c)^2 product in dense_out), and where each entry of
-    # dense_out goes in the flattened (N, c, N, c) virtual system
+    # dense_out adds in the flattened (n, n) system
     dense_rows: torch.Tensor | None = None
     dense_buffer: torch.Tensor | None = None
     dense_chunks: list[tuple[int, int, int, int]] | None = None
@@ -465,7 +473,9 @@ def _build_problem(
     cam_of_img = np.zeros(N, np.int64)
     cam_of_img[img] = cam
     v = np.arange(c)
-    vmap = np.where(v < 6, 6 * np.arange(N)[:, None] + v, 6 * N + k * cam_of_img[:, None] + v - 6)
+    vmap = np.where(v < 6, 6 * np.arange(N)[:, None] + v, 6 * N + k * cam_of_img[:, None] + v - 6)  # (N, c)
+    n = 6 * N + k * C
+    own_targets = vmap[:, :, None] * n + vmap[:, None, :]  # (N, c, c)
 
     chunk_of_point = _plan_dense_chunks(img, pt, N, c) if O else None
     pp_buckets = []
@@ -475,7 +485,9 @@ def _build_problem(
         a, b = _pairs_within_groups(order, pt[order])
         swap = img[a] > img[b]
         a, b = np.where(swap, b, a), np.where(swap, a, b)
-        pp_buckets = _pair_buckets(a, b, img[a] * N + img[b], N, pad=O)
+        for bi, bj, ia, ib in _pair_buckets(a, b, img[a] * N + img[b], N, pad=O):
+            va, vb = vmap[bi][:, :, None], vmap[bj][:, None, :]  # (u, c, 1), (u, 1, c)
+            pp_buckets.append((ia, ib, (va * n + vb).ravel(), (vb * n + va).ravel()))
     bounds = np.r_[0, np.cumsum(np.bincount(img, minlength=N))]
 
     def T(x, dt=torch.long):
@@ -498,13 +510,13 @@ def _build_problem(
         by_point=_segment_matrix(pt, P, device, dtype),
         vmap=T(vmap.reshape(-1)),
         fold=k > 0,
-        cam_of_img=T(cam_of_img),
+        own_targets=T(own_targets.reshape(-1)),
         held=T(np.flatnonzero(~np.r_[pose_free.reshape(-1), intr_free.reshape(-1)])),
         img_slices=[(int(bounds[i]), int(bounds[i + 1])) for i in range(N)],
-        pp_buckets=[(T(bi), T(bj), T(ia), T(ib)) for bi, bj, ia, ib in pp_buckets],
+        pp_buckets=[tuple(T(x) for x in bucket) for bucket in pp_buckets],
     )
     if chunk_of_point is not None:
-        rows, num_rows, chunks, targets = _dense_chunks(img, pt, chunk_of_point, N, c)
+        rows, num_rows, chunks, targets = _dense_chunks(img, pt, chunk_of_point, vmap, n)
         prob.dense_rows = T(rows)
         prob.dense_buffer = torch.zeros(num_rows, c, dtype=dtype, device=device)
         prob.dense_chunks = chunks
@@ -536,14 +548,16 @@ def _project(prob: _Problem, R, t, params, X, jacobians: bool) -> torch.Tensor:
     """Residuals ``projected - observed`` (2, O), or with ``jacobians`` the (2, 4 + c, O) tensor:
     for the u and v rows of every observation the columns ``[point (3), residual (1), rotation
     update (3), translation (3), free intrinsics (k)]``. Observation-last ("structure of arrays")
-    layout, so that every elementwise operation runs over O contiguous values. The derivatives are
-    analytic (checked against autograd in the tests)."""
+    layout, so that every elementwise operation runs over O contiguous values; every column is
+    written in place into one buffer. The derivatives are analytic (checked against autograd in the
+    tests)."""
     O = prob.pt.shape[0]
+    k = len(prob.intr_cols)
     Xo = _per_obs(X, prob.pt)  # (3, O)
     RX = torch.empty_like(Xo)
     for i, (s, e) in enumerate(prob.img_slices):  # each image's observations are contiguous
         torch.mm(R[i], Xo[:, s:e], out=RX[:, s:e])
-    Xc = RX + _per_obs(t, prob.img)
+    Xc = RX.add_(_per_obs(t, prob.img)) if not jacobians else RX + _per_obs(t, prob.img)
     z = Xc[2]
     z = torch.where(z.abs() < 1e-12, torch.full_like(z, 1e-12), z)
     iz = 1.0 / z
@@ -556,27 +570,39 @@ def _project(prob: _Problem, R, t, params, X, jacobians: bool) -> torch.Tensor:
     radial = 1.0 + k1 * r2 + k2 * r2 * r2
     xd = x * radial + 2.0 * p1 * xy + p2 * (r2 + 2.0 * xx)
     yd = y * radial + p1 * (r2 + 2.0 * yy) + 2.0 * p2 * xy
-    res = torch.stack([fx * xd + cx, fy * yd + cy]) - prob.uv
     if not jacobians:
-        return res
+        return torch.stack([fx * xd + cx, fy * yd + cy]) - prob.uv
+    J = torch.empty(2, 10 + k, O, dtype=X.dtype, device=X.device)
+    torch.sub(fx * xd + cx, prob.uv[0], out=J[0, 3])
+    torch.sub(fy * yd + cy, prob.uv[1], out=J[1, 3])
     dr = 2.0 * (k1 + 2.0 * k2 * r2)
     dxx = radial + xx * dr + 2.0 * p1 * y + 6.0 * p2 * x
     dxy = xy * dr + 2.0 * p1 * x + 2.0 * p2 * y
     dyy = radial + yy * dr + 6.0 * p1 * y + 2.0 * p2 * x
     fxz, fyz = fx * iz, fy * iz
-    J_cam = torch.stack(
-        [dxx * fxz, dxy * fxz, -(dxx * x + dxy * y) * fxz, dxy * fyz, dyy * fyz, -(dxy * x + dyy * y) * fyz]
-    ).reshape(2, 3, O)  # d pixel / d X_cam (= d pixel / d t)
-    J_pt = torch.empty_like(J_cam)  # d pixel / d X = J_cam R, per image
+    # d pixel / d X_cam (= d pixel / d t), columns 7:10
+    J_cam = J[:, 7:10]
+    torch.mul(dxx, fxz, out=J_cam[0, 0])
+    torch.mul(dxy, fxz, out=J_cam[0, 1])
+    torch.mul(dxx * x + dxy * y, -fxz, out=J_cam[0, 2])
+    torch.mul(dxy, fyz, out=J_cam[1, 0])
+    torch.mul(dyy, fyz, out=J_cam[1, 1])
+    torch.mul(dxy * x + dyy * y, -fyz, out=J_cam[1, 2])
+    # d pixel / d X = J_cam R, per image (columns 0:3)
     for i, (s, e) in enumerate(prob.img_slices):
-        torch.matmul(R[i].T, J_cam[:, :, s:e], out=J_pt[:, :, s:e])
-    J_rot = torch.linalg.cross(RX.expand(2, 3, O), J_cam, dim=1)  # -(J_cam [R X]_x)
+        torch.matmul(R[i].T, J_cam[:, :, s:e], out=J[:, :3, s:e])
+    # rotation update: d pixel / d w = -(J_cam [R X]_x) = (R X) x J_cam per row (columns 4:7)
+    a0, a1, a2 = RX.unbind(0)
+    for r in range(2):
+        j0, j1, j2 = J_cam[r].unbind(0)
+        torch.sub(a1 * j2, a2 * j1, out=J[r, 4])
+        torch.sub(a2 * j0, a0 * j2, out=J[r, 5])
+        torch.sub(a0 * j1, a1 * j0, out=J[r, 6])
     # d pixel / d OpenCV param m (u row, v row); None is an exact zero
-    one = None
     u8 = (
         lambda: xd,
         None,
-        lambda: one,
+        lambda: None,
         None,
         lambda: fx * x * r2,
         lambda: fx * x * r2 * r2,
@@ -587,24 +613,24 @@ def _project(prob: _Problem, R, t, params, X, jacobians: bool) -> torch.Tensor:
         None,
         lambda: yd,
         None,
-        lambda: one,
+        lambda: None,
         lambda: fy * y * r2,
         lambda: fy * y * r2 * r2,
         lambda: fy * (r2 + 2.0 * yy),
         lambda: fy * 2.0 * xy,
     )
-    if any(m in (2, 3) for cols in prob.intr_cols for m in cols):
-        one = torch.ones_like(x)
-    zero = torch.zeros_like(x)
-    cols = []
-    for row in (u8, v8):
-        for ms in prob.intr_cols:
-            terms = [row[m]() for m in ms if row[m] is not None]
-            cols.append(sum(terms[1:], terms[0]) if terms else zero)
-    parts = [J_pt, res[:, None], J_rot, J_cam]
-    if cols:
-        parts.append(torch.stack(cols).reshape(2, len(prob.intr_cols), O))
-    return torch.cat(parts, 1)
+    for r, row in enumerate((u8, v8)):
+        for j, ms in enumerate(prob.intr_cols):
+            out = J[r, 10 + j]
+            terms = [row[m]() for m in ms if row[m] is not None]  # None: d pixel / d principal point = 1
+            if not terms:
+                out.zero_()
+            for q, term in enumerate(terms):
+                if q == 0:
+                    out.copy_(term) if term is not None else out.fill_(1.0)
+                else:
+                    out.add_(term if term is not None else 1.0)
+    return J
 
 
 def _cost(prob: _Problem, r: torch.Tensor, config: BAConfig):
@@ -632,7 +658,10 @@ def _solve_step(prob: _Problem, J: torch.Tensor, wr: torch.Tensor, mu: torch.Ten
     c = 6 + k
     O = J.shape[2]
     n = 6 * N + k * C
-    WJ = J * wr  # (2, 4 + c, O): weighted Jacobian and weighted residual
+    # weighted [J_pt (3), r (1), u (1, below), J_c (c)]: u is filled once the points are factored
+    WJ = torch.empty(2, 5 + c, O, dtype=J.dtype, device=J.device)
+    torch.mul(J[:, :4], wr, out=WJ[:, :4])
+    torch.mul(J[:, 4:], wr, out=WJ[:, 5:])
     Jp, Jc = J[:, :3], J[:, 4:]
     ptf = prob.pt_free.to(J.dtype)
     fm = torch.cat([prob.pose_free.reshape(-1), prob.intr_free.reshape(-1)]).to(J.dtype)
@@ -656,61 +685,59 @@ def _solve_step(prob: _Problem, J: torch.Tensor, wr: torch.Tensor, mu: torch.Ten
     LJ = (
         Linv_o[:, 0, None] * Jp[:, 0] + Linv_o[:, 1, None] * Jp[:, 1] + Linv_o[:, 2, None] * Jp[:, 2]
     )  # (3, 2, O)
-    G = LJ[:, 0, None] * WJ[0, None, 4:]
-    G.addcmul_(LJ[:, 1, None], WJ[1, None, 4:])
+    G = LJ[:, 0, None] * WJ[0, None, 5:]
+    G.addcmul_(LJ[:, 1, None], WJ[1, None, 5:])
+    # the point part of the reduced right-hand side, E Hd^-1 g_p = sum_o J_c^T W u_o per image, with
+    # u_o = J_pt Hd^-1 g_p (2,) per observation: one more column of the per-image products below
+    h_o = _per_obs((Hinv @ gp[..., None])[..., 0], prob.pt)  # (3, O)
+    u = Jp[:, 0] * h_o[0] + Jp[:, 1] * h_o[1] + Jp[:, 2] * h_o[2]  # (2, O)
+    torch.mul(u, wr, out=WJ[:, 4])
 
-    # each image's own block (its observations are contiguous):
-    # D1 = J_c^T W [r, J_c] (the gradient and the camera Hessian), D2 = sum_o G_o^T G_o, and
-    # Fg = sum_o G_o^T L^-1 g_p = E Hd^-1 g_p, the point part of the reduced right-hand side
-    D1 = _zeros(N, c, 1 + c, like=J)
+    # each image's own block (its observations are contiguous): D1 = J_c^T W [r, u, J_c] (the
+    # gradient, E Hd^-1 g_p and the camera Hessian) and, unless the dense chunks hold them,
+    # D2 = sum_o G_o^T G_o
+    D1 = _zeros(N, c, 2 + c, like=J)
     D2 = _zeros(N, c, c, like=J)
-    Fg3 = _zeros(N, 3, c, 1, like=J)
     WJc1 = WJ[:, 3:]
-    q_o = _per_obs((Linv @ gp[..., None])[..., 0], prob.pt)[:, :, None]  # (3, O, 1)  L^-1 g_p
-    dense = prob.dense_chunks is not None  # the dense chunks hold the own G^T G terms as well
+    dense = prob.dense_chunks is not None
     for i, (s, e) in enumerate(prob.img_slices):
         d1 = D1[i]
         d1.addmm_(Jc[0, :, s:e], WJc1[0, :, s:e].T).addmm_(Jc[1, :, s:e], WJc1[1, :, s:e].T)
-        torch.matmul(G[:, :, s:e], q_o[:, s:e], out=Fg3[i])
         if not dense:
             d2 = D2[i]
             d2.addmm_(G[0, :, s:e], G[0, :, s:e].T).addmm_(G[1, :, s:e], G[1, :, s:e].T)
             d2.addmm_(G[2, :, s:e], G[2, :, s:e].T)
-    g_img, H_img = D1[:, :, 0], D1[:, :, 1:]
+    g_img, H_img = D1[:, :, 0], D1[:, :, 2:]
     diag_img = torch.diagonal(H_img, dim1=-2, dim2=-1)
+    rhs_img = D1[:, :, 1] - g_img
     if prob.fold:
         diag_c = _zeros(n, like=J).index_add_(0, prob.vmap, diag_img.reshape(-1))
         g_c = _zeros(n, like=J).index_add_(0, prob.vmap, g_img.reshape(-1))
+        rhs = _zeros(n, like=J).index_add_(0, prob.vmap, rhs_img.reshape(-1))
     else:
-        diag_c, g_c = diag_img.reshape(-1), g_img.reshape(-1)
+        diag_c, g_c, rhs = diag_img.reshape(-1), g_img.reshape(-1), rhs_img.reshape(-1)
     # gradients of held parameters are zeroed, so the gradient test and the step ignore them
     gmax = torch.maximum((g_c * fm).abs().max(), gp.abs().max())
 
-    # reduced camera system  S = H_cc - E Hpp^-1 E^T,  rhs = b_c - E Hpp^-1 b_p  over the virtual
-    # variables (N, c, N, c); Sb is its (N, N, c, c) view of image blocks (i, j)
-    rhs = (Fg3.sum(1)[:, :, 0] - g_img).reshape(-1)
-    S4 = _zeros(N, c, N, c, like=J)
-    Sb = S4.permute(0, 2, 1, 3)
-    images = torch.arange(N, device=J.device)
-    Sb[images, images] = H_img - D2
+    # reduced camera system  S = H_cc - E Hpp^-1 E^T,  rhs = b_c - E Hpp^-1 b_p  over the true
+    # variables, assembled flat: every image block adds where its virtual variables map (``vmap``)
+    S = _zeros(n * n, like=J)
+    S.index_add_(0, prob.own_targets, (H_img if dense else H_img - D2).reshape(-1))
     if dense:  # - sum over each chunk's points of G_a^T G_b for all its image pairs: one GEMM each
         buf, out = prob.dense_buffer, prob.dense_out
         buf.index_copy_(0, prob.dense_rows, G.permute(2, 0, 1).reshape(3 * O, c))
         for r0, k3, w, m0 in prob.dense_chunks:
             Gd = buf[r0 : r0 + k3 * w].view(k3, w * c)
             torch.mm(Gd.T, Gd, out=out[m0 : m0 + (w * c) ** 2].view(w * c, w * c))
-        S4.view(-1).index_add_(0, prob.dense_targets, out, alpha=-1.0)
+        S.index_add_(0, prob.dense_targets, out, alpha=-1.0)
     if prob.pp_buckets:  # blocks of image pairs: - sum G_a^T G_b, gathered per observation pair
         G_pad = _zeros(O + 1, 3, c, like=J)
         G_pad[:O] = G.permute(2, 0, 1)
-    for bi, bj, ia, ib in prob.pp_buckets:
-        u, m = ia.shape
-        B = _take(G_pad, ia).reshape(u, 3 * m, c).transpose(1, 2) @ _take(G_pad, ib).reshape(u, 3 * m, c)
-        Sb.index_put_((bi, bj), -B, accumulate=True)
-        Sb.index_put_((bj, bi), -B.transpose(1, 2), accumulate=True)
-    S = _fold_blocks(prob, Sb)
-    if prob.fold:
-        rhs = _zeros(n, like=J).index_add_(0, prob.vmap, rhs)
+    for ia, ib, t_ab, t_ba in prob.pp_buckets:
+        u_, m = ia.shape
+        B = _take(G_pad, ia).reshape(u_, 3 * m, c).transpose(1, 2) @ _take(G_pad, ib).reshape(u_, 3 * m, c)
+        S.index_add_(0, t_ab, B.reshape(-1), alpha=-1.0).index_add_(0, t_ba, B.reshape(-1), alpha=-1.0)
+    S = S.view(n, n)
     # LM damping on the diagonal: mu * clamp(diag(J^T W J), 1e-6, 1e32), as Ceres does
     D_c = mu * diag_c.clamp(1e-6, 1e32)
     S.diagonal().add_(D_c)
@@ -739,25 +766,6 @@ def _solve_step(prob: _Problem, J: torch.Tensor, wr: torch.Tensor, mu: torch.Ten
     model_decrease = 0.5 * (dDd - gd)
     ok = (info == 0) & torch.isfinite(dc).all() & torch.isfinite(d_pt).all()
     return d_pose, d_intr, d_pt, gmax, model_decrease, ok
-
-
-def _fold_blocks(prob: _Problem, Sb: torch.Tensor) -> torch.Tensor:
-    """The (n, n) reduced camera system over the true variables ``[poses (6 N), intrinsics (k C)]``
-    from its (N, N, c, c) image blocks over the virtual variables (block (i, j) couples images i
-    and j): pose blocks are placed, intrinsic rows and columns are summed over the images of
-    each camera."""
-    N, C, k = prob.N, prob.C, prob.A.shape[0]
-    S = _zeros(6 * N + k * C, 6 * N + k * C, like=Sb)
-    S[: 6 * N, : 6 * N] = Sb[:, :, :6, :6].permute(0, 2, 1, 3).reshape(6 * N, 6 * N)
-    if k:
-        cam = prob.cam_of_img
-        rows = _zeros(C, N, k, 6, like=S).index_add_(0, cam, Sb[:, :, 6:, :6])  # (camera, image, k, 6)
-        S[6 * N :, : 6 * N] = rows.permute(0, 2, 1, 3).reshape(C * k, 6 * N)
-        S[: 6 * N, 6 * N :] = S[6 * N :, : 6 * N].T
-        ii = _zeros(C, N, k, k, like=S).index_add_(0, cam, Sb[:, :, 6:, 6:])
-        ii = _zeros(C, C, k, k, like=S).index_add_(1, cam, ii)
-        S[6 * N :, 6 * N :] = ii.permute(0, 2, 1, 3).reshape(C * k, C * k)
-    return S
 
 
 def _apply(prob: _Problem, R, t, params, X, d_pose, d_intr, d_pt):
@@ -835,7 +843,10 @@ def _bundle_adjust(poses, cameras, camera_of_image, points, tracks, config, dtyp
         d_norm = torch.sqrt((d_pose * d_pose).sum() + (d_intr * d_intr).sum() + (d_pt * d_pt).sum())
         step_conv = ok & (d_norm <= ptol * (x_norm + ptol))
         cand = _apply(prob, R, t, params, X, d_pose, d_intr, d_pt)
-        new_cost, _ = _cost(prob, _project(prob, *cand, jacobians=False), config)
+        # linearise at the candidate at once: an accepted step (most of them) then needs no second
+        # projection; on the CPU a rejected one costs only this Jacobian, which is dropped
+        J_new = _project(prob, *cand, jacobians=True)
+        new_cost, wr_new = _cost(prob, J_new[:, 3], config)
         gain = (cost - new_cost) / model_dec
         accept = ok & (model_dec > 0) & torch.isfinite(new_cost) & (gain > 1e-3) & ~done & ~grad_conv
         # trust-region update (Ceres / Nielsen)
@@ -849,11 +860,13 @@ def _bundle_adjust(poses, cameras, camera_of_image, points, tracks, config, dtyp
         newly = grad_conv | step_conv | func_conv | (radius < 1e-32)
         converged = converged | (newly & ~done)
         done = done | newly
-        # re-linearise at the new point; on the CPU, where reading a flag costs nothing, skip it
-        # after a rejected step (the state did not change)
-        if it + 1 < config.max_iterations and (device.type != "cpu" or bool(accept)):
-            Jr = _project(prob, R, t, params, X, jacobians=True)
-            _, wr = _cost(prob, Jr[:, 3], config)
+        # keep the linearisation of the accepted point; on the CPU, where reading a flag costs
+        # nothing, choose on the host instead of selecting every entry on the device
+        if device.type == "cpu":
+            if bool(accept):
+                Jr, wr = J_new, wr_new
+        else:
+            Jr, wr = torch.where(accept, J_new, Jr), torch.where(accept, wr_new, wr)
         if (it + 1) % check_every == 0 and bool(done):
             break
 
