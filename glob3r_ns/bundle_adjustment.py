@@ -255,16 +255,19 @@ def _pair_buckets(a: np.ndarray, b: np.ndarray, key: np.ndarray, N: int, pad: in
 
 # Cost model of the two ways to assemble the point part of the reduced camera system, in seconds
 # on one core of the 2-core CI CPU: per float64 moved by a gather, per float64 scattered, per GEMM
-# flop, per torch call. Only the choice between the two depends on it, never the result.
-_T_GATHER, _T_SCATTER, _T_FLOP, _T_CALL = 5e-9, 8e-9, 1.0 / 57e9, 1.5e-5
+# flop, per torch call, per dense chunk (its slice, product and bookkeeping) and per entry of a
+# chunk's product added into the system. Only the choice between them depends on it, never the result.
+_T_GATHER, _T_SCATTER, _T_FLOP, _T_CALL = 5e-9, 8e-9, 1.0 / 69e9, 1.5e-5
+_T_CHUNK, _T_ADD = 2e-5, 1e-9
 _DENSE_MAX = 2**25  # entries of each dense chunk buffer (256 MiB in float64)
 
 
-def _greedy_chunks(masks: list[int], order: np.ndarray, P: int, width: int) -> np.ndarray:
+def _greedy_chunks(masks: list[int], runs: np.ndarray, order: np.ndarray, P: int, width: int) -> np.ndarray:
     """(P,) chunk of every point: points taken in ``order`` join the current chunk while the
-    chunk's images (the union of the points' image bit masks ``masks``, in that order) stay at
-    most ``width``."""
-    ids = np.empty(order.shape[0], np.int64)
+    chunk's images (the union of the points' image bit masks) stay at most ``width``. ``masks``
+    are the distinct masks of consecutive points in that order and ``runs`` how many points
+    share each (identical points never cut a chunk, so they are taken together)."""
+    ids = np.empty(len(masks), np.int64)
     cur, q = 0, 0
     for i, m in enumerate(masks):
         u = cur | m
@@ -272,7 +275,7 @@ def _greedy_chunks(masks: list[int], order: np.ndarray, P: int, width: int) -> n
             q, u = q + 1, m
         cur, ids[i] = u, q
     chunk = np.zeros(P, np.int64)
-    chunk[order] = ids
+    chunk[order] = np.repeat(ids, runs)
     return chunk
 
 
@@ -283,16 +286,15 @@ def _plan_dense_chunks(img: np.ndarray, pt: np.ndarray, N: int, c: int) -> np.nd
     img, pt: (O,) image and point of each observation, sorted by image. A chunk's dense matrix has
     3 rows per point and ``c`` columns per image that its points are seen in, and costs
     ``2 (w c)^2 3 K`` flops, so chunks should hold points seen in the same few images: points are
-    ordered by (first, last) image and cut greedily whenever a chunk would span more than ``width``
-    images. Ordered images (each point seen by a few neighbouring views) give narrow chunks; one
-    chunk with every image suits small problems. Tries widths of 1.5, 2 and 3 track lengths and N."""
+    ordered by (first, last) or by (median, first, last) image and cut greedily whenever a chunk
+    would span more than ``width`` images. Ordered images (each point seen by a few neighbouring views) give narrow
+    chunks; one chunk with every image suits small problems. Tries widths of 1.25, 1.5, 2 and 3
+    track lengths and N."""
     O = img.shape[0]
     P = int(pt.max()) + 1
     by_pt = np.argsort(pt, kind="stable")  # by point, then image (observations are sorted by image)
     used, starts, m = np.unique(pt[by_pt], return_index=True, return_counts=True)
     img_p = img[by_pt]
-    first, last = img_p[starts], np.maximum.reduceat(img_p, starts)
-    order = np.lexsort((last, first))
     # each point's images as a bit mask (a point has at most one observation per image, so the sum
     # of distinct powers of two is their union), 64 images per word
     words = [
@@ -301,23 +303,31 @@ def _plan_dense_chunks(img: np.ndarray, pt: np.ndarray, N: int, c: int) -> np.nd
         )
         for q in range((N + 63) // 64)
     ]
-    masks_w = np.stack(words, 1).astype(np.uint64)[order]
-    masks = [int.from_bytes(row.tobytes(), "little") for row in masks_w]
-    order = used[order]
+    words = np.stack(words, 1).astype(np.uint64)  # (points, words)
     pairs = float((m * (m - 1) // 2).sum())
     best_time = 1.3 * pairs * 6 * c * _T_GATHER + 3 * c * O * _T_GATHER + 3 * N * _T_CALL
     best = None
     track = int(np.median(m))
-    for width in sorted({min(N, int(f * track)) for f in (1.5, 2, 3)} | {N}):
-        chunk_of_point = _greedy_chunks(masks, order, P, width)
-        keys = np.unique(chunk_of_point[pt] * N + img)  # (chunk, image) pairs present
-        w = np.bincount(keys // N)
-        K = np.bincount(chunk_of_point[used], minlength=w.shape[0])
-        size = int((3 * K * w * c).sum())
-        t = float((2.0 * (w * c) ** 2 * 3 * K).sum()) * _T_FLOP
-        t += 3 * w.shape[0] * _T_CALL + 3 * c * O * _T_SCATTER
-        if size <= _DENSE_MAX and t < best_time:
-            best_time, best = t, chunk_of_point
+    first, last, median = img_p[starts], np.maximum.reduceat(img_p, starts), img_p[starts + m // 2]
+    # two orders: by (first, last) image suits bands of neighbouring views; by the median image
+    # first, a point also seen from a few far views (wide-baseline or loop matches) still sits
+    # beside the points of its neighbourhood
+    for keys in ((last, first), (last, first, median)):
+        order = np.lexsort((*words.T, *keys))  # points with the same images become neighbours
+        wo = words[order]
+        new = np.r_[True, (wo[1:] != wo[:-1]).any(1)]
+        masks = [int.from_bytes(row.tobytes(), "little") for row in wo[new]]
+        runs = np.diff(np.r_[np.flatnonzero(new), order.shape[0]])
+        for width in sorted({min(N, int(f * track)) for f in (1.25, 1.5, 2, 3)} | {N}):
+            chunk_of_point = _greedy_chunks(masks, runs, used[order], P, width)
+            keys = np.unique(chunk_of_point[pt] * N + img)  # (chunk, image) pairs present
+            w = np.bincount(keys // N)
+            K = np.bincount(chunk_of_point[used], minlength=w.shape[0])
+            size = int((3 * K * w * c).sum())
+            t = float((2.0 * (w * c) ** 2 * 3 * K).sum()) * _T_FLOP
+            t += w.shape[0] * _T_CHUNK + float(((w * c) ** 2).sum()) * _T_ADD + 3 * c * O * _T_SCATTER
+            if size <= _DENSE_MAX and t < best_time:
+                best_time, best = t, chunk_of_point
     return best
 
 
@@ -554,9 +564,9 @@ def _project(prob: _Problem, R, t, params, X, jacobians: bool) -> torch.Tensor:
     O = prob.pt.shape[0]
     k = len(prob.intr_cols)
     Xo = _per_obs(X, prob.pt)  # (3, O)
-    RX = torch.empty_like(Xo)
-    for i, (s, e) in enumerate(prob.img_slices):  # each image's observations are contiguous
-        torch.mm(R[i], Xo[:, s:e], out=RX[:, s:e])
+    Ro = _per_obs(R, prob.img).view(3, 3, O)  # R[a, b] of each observation's image
+    RX = Ro[:, 0] * Xo[0]
+    RX.addcmul_(Ro[:, 1], Xo[1]).addcmul_(Ro[:, 2], Xo[2])
     Xc = RX.add_(_per_obs(t, prob.img)) if not jacobians else RX + _per_obs(t, prob.img)
     z = Xc[2]
     z = torch.where(z.abs() < 1e-12, torch.full_like(z, 1e-12), z)
@@ -588,9 +598,11 @@ def _project(prob: _Problem, R, t, params, X, jacobians: bool) -> torch.Tensor:
     torch.mul(dxy, fyz, out=J_cam[1, 0])
     torch.mul(dyy, fyz, out=J_cam[1, 1])
     torch.mul(dxy * x + dyy * y, -fyz, out=J_cam[1, 2])
-    # d pixel / d X = J_cam R, per image (columns 0:3)
-    for i, (s, e) in enumerate(prob.img_slices):
-        torch.matmul(R[i].T, J_cam[:, :, s:e], out=J[:, :3, s:e])
+    # d pixel / d X = J_cam R (columns 0:3)
+    for r in range(2):
+        out = J[r, :3]
+        torch.mul(Ro[0], J_cam[r, 0], out=out)
+        out.addcmul_(Ro[1], J_cam[r, 1]).addcmul_(Ro[2], J_cam[r, 2])
     # rotation update: d pixel / d w = -(J_cam [R X]_x) = (R X) x J_cam per row (columns 4:7)
     a0, a1, a2 = RX.unbind(0)
     for r in range(2):
@@ -749,11 +761,10 @@ def _solve_step(prob: _Problem, J: torch.Tensor, wr: torch.Tensor, mu: torch.Ten
     d_pose = dc[: 6 * N].reshape(N, 6)
     d_intr = dc[6 * N :].reshape(C, k)
     # back-substitution: d_p = Hpp^-1 (b_p - E^T d_c), b_p = -g_p, with E^T d_c = J_pt^T W (J_c d_c)
-    # and J_c d_c (2, O) one product per image's observations
-    dc_img = (dc[prob.vmap] if prob.fold else dc).reshape(N, c)
-    Jcd = _zeros(2, O, like=J)
-    for i, (s, e) in enumerate(prob.img_slices):
-        torch.matmul(dc_img[i], Jc[:, :, s:e], out=Jcd[:, s:e])
+    dc_o = _per_obs((dc[prob.vmap] if prob.fold else dc).reshape(N, c), prob.img)  # (c, O)
+    Jcd = Jc[:, 0] * dc_o[0]  # (2, O)
+    for v in range(1, c):
+        Jcd.addcmul_(Jc[:, v], dc_o[v])
     Jcd *= wr
     Etd = Jp[0] * Jcd[0] + Jp[1] * Jcd[1]  # (3, O)
     d_pt = (Hinv @ (-gp - _sum_by(prob.by_point, Etd))[..., None])[..., 0]
