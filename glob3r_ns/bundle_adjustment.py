@@ -279,13 +279,14 @@ def _greedy_chunks(masks: list[int], runs: np.ndarray, order: np.ndarray, P: int
     return chunk
 
 
-def _plan_dense_chunks(img: np.ndarray, pt: np.ndarray, N: int, c: int) -> np.ndarray | None:
+def _plan_dense_chunks(img: np.ndarray, pt: np.ndarray, N: int, c: int, extra: int = 0) -> np.ndarray | None:
     """(P,) chunk of every point for the dense Schur assembly, or None when the per-pair products
     are cheaper (by the cost model above).
 
     img, pt: (O,) image and point of each observation, sorted by image. A chunk's dense matrix has
-    3 rows per point and ``c`` columns per image that its points are seen in, and costs
-    ``2 (w c)^2 3 K`` flops, so chunks should hold points seen in the same few images: points are
+    3 rows per point and ``c`` columns per image that its points are seen in (plus ``extra``
+    columns shared by every chunk, see ``_dense_chunks``), and costs ``2 ((w c + extra)^2 3 K``
+    flops, so chunks should hold points seen in the same few images: points are
     ordered by (first, last) or by (median, first, last) image and cut greedily whenever a chunk
     would span more than ``width`` images. Ordered images (each point seen by a few neighbouring views) give narrow
     chunks; one chunk with every image suits small problems. Tries widths of 1.25, 1.5, 2 and 3
@@ -323,31 +324,44 @@ def _plan_dense_chunks(img: np.ndarray, pt: np.ndarray, N: int, c: int) -> np.nd
             keys = np.unique(chunk_of_point[pt] * N + img)  # (chunk, image) pairs present
             w = np.bincount(keys // N)
             K = np.bincount(chunk_of_point[used], minlength=w.shape[0])
-            size = int((3 * K * w * c).sum())
-            t = float((2.0 * (w * c) ** 2 * 3 * K).sum()) * _T_FLOP
-            t += w.shape[0] * _T_CHUNK + float(((w * c) ** 2).sum()) * _T_ADD + 3 * c * O * _T_SCATTER
+            cols = w * c + extra
+            size = int((3 * K * cols).sum())
+            t = float((2.0 * cols**2 * 3 * K).sum()) * _T_FLOP
+            t += w.shape[0] * _T_CHUNK + float((cols**2).sum()) * _T_ADD + 3 * c * O * _T_SCATTER
             if size <= _DENSE_MAX and t < best_time:
                 best_time, best = t, chunk_of_point
     return best
 
 
-def _dense_chunks(img: np.ndarray, pt: np.ndarray, chunk_of_point: np.ndarray, vmap: np.ndarray, n: int):
+def _dense_chunks(
+    img: np.ndarray, pt: np.ndarray, chunk_of_point: np.ndarray, vmap: np.ndarray, n: int, shared_k: int
+):
     """Index structures of the dense Schur assembly for a chunking of the points.
 
     vmap: (N, c) true variable of each image's virtual camera-side variables; n: number of true
-    variables. Every chunk's dense (3 K, w c) matrix (rows: its points x 3, columns: its images x c)
-    is stored as 3 K w consecutive rows of c values in one (num_rows, c) buffer. Returns (rows (3 O,)
-    int64, num_rows, chunks, targets): ``rows[3 o + k]`` is the buffer row of row k of observation
-    o's (3, c) block; chunks are (first row, 3 K, w, m0): the chunk's (w c, w c) product is stored
-    at ``m0`` of one flat output, whose entries ``targets`` adds into the flattened (n, n) system
-    (several entries may add into one, e.g. shared intrinsics)."""
-    N = vmap.shape[0]
+    variables; shared_k: 0, or the number k of free intrinsics when all images share one camera.
+    A chunk's dense matrix has 3 rows per point (its K points) and one block of ``b`` columns per
+    image its points are seen in: ``b = c`` (pose and the image's virtual intrinsics), or with a
+    shared camera ``b = 6`` (pose) plus ``e = ceil(k / 6)`` blocks of 6 for the camera's
+    intrinsics, whose rows hold each point's terms summed over its observations (the intrinsic
+    part of the point's row of E Hd^-1/2, which is the same for every image of one camera). The
+    chunk matrix is stored row-major in one flat buffer, a multiple of ``b`` long, as rows of
+    ``b``. Returns (rows (3 O,), point_rows (3 U e,), used (U,), num_rows, chunks, targets):
+    ``rows[3 o + r]`` is the buffer row of row r of observation o's block, ``point_rows`` those of
+    the intrinsic blocks of the used points ``used`` (3 rows, e blocks each); chunks are (first
+    flat entry, rows, columns, m0): the chunk's (columns, columns) product is stored at ``m0`` of
+    one flat output, whose entries ``targets`` adds into the flattened (n, n) system (several
+    entries may add into one, e.g. shared intrinsics; padding columns add into entry n n, past it)."""
+    N, c = vmap.shape
+    b = 6 if shared_k else c
+    e = -(-shared_k // 6)
     ch = chunk_of_point[pt]  # (O,)
     keys = np.unique(ch * N + img)
     kc = keys // N
     chunk_ids = np.unique(kc)
     starts = np.searchsorted(kc, chunk_ids)
     w = np.diff(np.r_[starts, keys.shape[0]])
+    wb = w + e  # column blocks of each chunk
     li = np.searchsorted(keys, ch * N + img) - starts[np.searchsorted(chunk_ids, ch)]  # local image
     used = np.unique(pt)
     order = used[np.lexsort((used, chunk_of_point[used]))]  # points by chunk, then id
@@ -355,19 +369,30 @@ def _dense_chunks(img: np.ndarray, pt: np.ndarray, chunk_of_point: np.ndarray, v
     K = np.bincount(cj, minlength=chunk_ids.shape[0])
     rank = np.empty(int(pt.max()) + 1, np.int64)
     rank[order] = np.arange(order.shape[0]) - np.repeat(np.cumsum(K) - K, K)  # local point
-    offsets = np.r_[0, np.cumsum(3 * K * w)]
+    offsets = np.r_[0, np.cumsum(3 * K * wb)]  # in rows of b
     j = np.searchsorted(chunk_ids, ch)
     rows = (
-        offsets[j][:, None] + (rank[pt][:, None] * 3 + np.arange(3)) * w[j][:, None] + li[:, None]
+        offsets[j][:, None] + (rank[pt][:, None] * 3 + np.arange(3)) * wb[j][:, None] + li[:, None]
     )  # (O, 3)
+    jp = np.searchsorted(chunk_ids, chunk_of_point[used])
+    point_rows = (
+        offsets[jp][:, None, None]
+        + (rank[used][:, None, None] * 3 + np.arange(3)[:, None]) * wb[jp][:, None, None]
+        + w[jp][:, None, None]
+        + np.arange(e)
+    )  # (U, 3, e)
+    intr = np.where(np.arange(6 * e) < shared_k, 6 * N + np.arange(6 * e), -1)  # -1: padding
     chunks, targets, m0 = [], [], 0
     for q in range(chunk_ids.shape[0]):
         images = keys[starts[q] : starts[q] + w[q]] % N
-        var = vmap[images].ravel()  # (w c,) true variable of each column of the chunk
-        targets.append((var[:, None] * n + var[None, :]).ravel())
-        chunks.append((int(offsets[q]), int(3 * K[q]), int(w[q]), m0))
+        var = vmap[images][:, :b].ravel()  # true variable of each column of the chunk
+        if e:
+            var = np.r_[var, intr]
+        t = var[:, None] * n + var[None, :]
+        targets.append(np.where((var[:, None] < 0) | (var[None, :] < 0), n * n, t).ravel())
+        chunks.append((int(offsets[q]) * b, int(3 * K[q]), int(wb[q]) * b, m0))
         m0 += var.shape[0] ** 2
-    return rows.reshape(-1), int(offsets[-1]), chunks, np.concatenate(targets)
+    return rows.reshape(-1), point_rows.reshape(-1), used, int(offsets[-1]), chunks, np.concatenate(targets)
 
 
 @dataclass
@@ -411,6 +436,10 @@ class _Problem:
     # (first row, 3 K, w, offset of its (w c)^2 product in dense_out), and where each entry of
     # dense_out adds in the flattened (n, n) system
     dense_rows: torch.Tensor | None = None
+    dense_point_rows: torch.Tensor | None = (
+        None  # with one shared camera: rows of the points' intrinsic blocks
+    )
+    dense_points: torch.Tensor | None = None  # (U,) the points those rows belong to
     dense_buffer: torch.Tensor | None = None
     dense_chunks: list[tuple[int, int, int, int]] | None = None
     dense_out: torch.Tensor | None = None
@@ -487,7 +516,11 @@ def _build_problem(
     n = 6 * N + k * C
     own_targets = vmap[:, :, None] * n + vmap[:, None, :]  # (N, c, c)
 
-    chunk_of_point = _plan_dense_chunks(img, pt, N, c) if O else None
+    # one shared camera with free intrinsics: the chunks carry the camera's intrinsics once (see
+    # ``_dense_chunks``) instead of once per image
+    shared_k = k if (C == 1 and k) else 0
+    extra = 6 * -(-shared_k // 6)
+    chunk_of_point = _plan_dense_chunks(img, pt, N, 6 if shared_k else c, extra) if O else None
     pp_buckets = []
     if chunk_of_point is None and O:
         # pairs of observations of the same point, oriented so that img[a] <= img[b]
@@ -526,9 +559,13 @@ def _build_problem(
         pp_buckets=[tuple(T(x) for x in bucket) for bucket in pp_buckets],
     )
     if chunk_of_point is not None:
-        rows, num_rows, chunks, targets = _dense_chunks(img, pt, chunk_of_point, vmap, n)
+        rows, point_rows, used, num_rows, chunks, targets = _dense_chunks(
+            img, pt, chunk_of_point, vmap, n, shared_k
+        )
         prob.dense_rows = T(rows)
-        prob.dense_buffer = torch.zeros(num_rows, c, dtype=dtype, device=device)
+        if shared_k:
+            prob.dense_point_rows, prob.dense_points = T(point_rows), T(used)
+        prob.dense_buffer = torch.zeros(num_rows, 6 if shared_k else c, dtype=dtype, device=device)
         prob.dense_chunks = chunks
         prob.dense_out = torch.empty(targets.shape[0], dtype=dtype, device=device)  # overwritten
         prob.dense_targets = T(targets)
@@ -733,14 +770,26 @@ def _solve_step(prob: _Problem, J: torch.Tensor, wr: torch.Tensor, mu: torch.Ten
 
     # reduced camera system  S = H_cc - E Hpp^-1 E^T,  rhs = b_c - E Hpp^-1 b_p  over the true
     # variables, assembled flat: every image block adds where its virtual variables map (``vmap``)
-    S = _zeros(n * n, like=J)
+    S = _zeros(n * n + 1, like=J)  # the last entry collects the chunks' padding
     S.index_add_(0, prob.own_targets, (H_img if dense else H_img - D2).reshape(-1))
     if dense:  # - sum over each chunk's points of G_a^T G_b for all its image pairs: one GEMM each
         buf, out = prob.dense_buffer, prob.dense_out
-        buf.index_copy_(0, prob.dense_rows, G.permute(2, 0, 1).reshape(3 * O, c))
-        for r0, k3, w, m0 in prob.dense_chunks:
-            Gd = buf[r0 : r0 + k3 * w].view(k3, w * c)
-            torch.mm(Gd.T, Gd, out=out[m0 : m0 + (w * c) ** 2].view(w * c, w * c))
+        b = buf.shape[1]  # c, or 6 (poses) with one shared camera
+        buf.index_copy_(0, prob.dense_rows, G[:, :b].permute(2, 0, 1).reshape(3 * O, b))
+        if prob.dense_point_rows is not None:  # the camera's intrinsic terms summed per point
+            Gi = _sum_by(prob.by_point, G[:, 6:].reshape(3 * k, O)).reshape(P, 3, k)
+            Gi_pad = _zeros(
+                prob.dense_points.shape[0],
+                3,
+                prob.dense_point_rows.shape[0] // prob.dense_points.shape[0] // 3 * b,
+                like=J,
+            )
+            Gi_pad[:, :, :k] = Gi.index_select(0, prob.dense_points)
+            buf.index_copy_(0, prob.dense_point_rows, Gi_pad.reshape(-1, b))
+        flat = buf.view(-1)
+        for f0, rows, cols, m0 in prob.dense_chunks:
+            Gd = flat[f0 : f0 + rows * cols].view(rows, cols)
+            torch.mm(Gd.T, Gd, out=out[m0 : m0 + cols * cols].view(cols, cols))
         S.index_add_(0, prob.dense_targets, out, alpha=-1.0)
     if prob.pp_buckets:  # blocks of image pairs: - sum G_a^T G_b, gathered per observation pair
         G_pad = _zeros(O + 1, 3, c, like=J)
@@ -749,7 +798,7 @@ def _solve_step(prob: _Problem, J: torch.Tensor, wr: torch.Tensor, mu: torch.Ten
         u_, m = ia.shape
         B = _take(G_pad, ia).reshape(u_, 3 * m, c).transpose(1, 2) @ _take(G_pad, ib).reshape(u_, 3 * m, c)
         S.index_add_(0, t_ab, B.reshape(-1), alpha=-1.0).index_add_(0, t_ba, B.reshape(-1), alpha=-1.0)
-    S = S.view(n, n)
+    S = S[: n * n].view(n, n)
     # LM damping on the diagonal: mu * clamp(diag(J^T W J), 1e-6, 1e32), as Ceres does
     D_c = mu * diag_c.clamp(1e-6, 1e32)
     S.diagonal().add_(D_c)

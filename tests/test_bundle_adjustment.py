@@ -237,23 +237,28 @@ def test_thread_count_is_restored(scene):
 
 
 @pytest.mark.parametrize(
-    "model, assembly",
+    "model, assembly, num_cameras",
     [
-        (CameraModel.SIMPLE_RADIAL, "auto"),
-        (CameraModel.OPENCV, "auto"),
-        (CameraModel.SIMPLE_RADIAL, "pairs"),
-        (CameraModel.OPENCV, "pairs"),
-        (CameraModel.OPENCV, "chunks"),
+        (CameraModel.SIMPLE_RADIAL, "auto", 2),
+        (CameraModel.OPENCV, "auto", 2),
+        (CameraModel.SIMPLE_RADIAL, "pairs", 2),
+        (CameraModel.OPENCV, "pairs", 2),
+        (CameraModel.OPENCV, "chunks", 2),
+        (CameraModel.SIMPLE_RADIAL, "chunks", 1),
+        (CameraModel.OPENCV, "chunks", 1),
+        (CameraModel.SIMPLE_RADIAL, "pairs", 1),
     ],
 )
-def test_schur_step_matches_dense_normal_equations(model, assembly, monkeypatch):
+def test_schur_step_matches_dense_normal_equations(model, assembly, num_cameras, monkeypatch):
     # the point part of the reduced system is assembled per observation pair or in dense chunks of
-    # points (one chunk per first image here), whichever the cost model picks; each must give the step
+    # points (one chunk per first image here), whichever the cost model picks; each must give the
+    # step, with the intrinsics per image in the chunks (two cameras) or once per chunk (one camera;
+    # OPENCV with the principal point has 8 free intrinsics, two padded blocks of 6)
     if assembly == "pairs":
-        monkeypatch.setattr(ba_module, "_plan_dense_chunks", lambda img, pt, N, c: None)
+        monkeypatch.setattr(ba_module, "_plan_dense_chunks", lambda img, pt, N, c, extra=0: None)
     elif assembly == "chunks":
 
-        def per_first_image(img, pt, N, c):
+        def per_first_image(img, pt, N, c, extra=0):
             first = np.full(pt.max() + 1, N)
             np.minimum.at(first, pt, img)
             return first
@@ -261,9 +266,11 @@ def test_schur_step_matches_dense_normal_equations(model, assembly, monkeypatch)
         monkeypatch.setattr(ba_module, "_plan_dense_chunks", per_first_image)
     sc = make_scene(5, 8, views_per_point=4, k1=-0.05, model=model, seed=2)
     poses, cameras, X = perturb(sc)
-    # two cameras, so that the intrinsics couple across cameras as well
-    cam_of_image = np.array([0, 0, 1, 1, 1])
-    cameras = Cameras(np.repeat(cameras.params, 2, 0), np.repeat(cameras.sizes, 2, 0), model)
+    if num_cameras == 2:  # so that the intrinsics couple across cameras as well
+        cam_of_image = np.array([0, 0, 1, 1, 1])
+        cameras = Cameras(np.repeat(cameras.params, 2, 0), np.repeat(cameras.sizes, 2, 0), model)
+    else:
+        cam_of_image = np.zeros(5, np.int64)
     cfg = BAConfig(loss="cauchy", refine_principal_point=True)
     dev, dt = torch.device("cpu"), torch.float64
     prob, _, images, cams = _build_problem(poses, cameras, cam_of_image, sc.tracks, cfg, dev, dt)
@@ -271,6 +278,7 @@ def test_schur_step_matches_dense_normal_equations(model, assembly, monkeypatch)
         assert prob.dense_chunks is None and prob.pp_buckets
     if assembly == "chunks":
         assert prob.dense_chunks is not None and len(prob.dense_chunks) > 1 and not prob.pp_buckets
+        assert (prob.dense_point_rows is not None) == (num_cameras == 1)
     args = [torch.tensor(a) for a in (poses.R[images], poses.t[images], cameras.params[cams], X)]
     Jr = _project(prob, *args, jacobians=True)  # (2, [point 3, residual, pose 6, intrinsics k], O)
     k = prob.A.shape[0]
