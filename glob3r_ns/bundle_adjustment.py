@@ -425,6 +425,9 @@ class _Problem:
     )  # (N c c,) where each entry of an image's own (c, c) block adds in the flat (n, n) system
     held: torch.Tensor  # indices of the held true camera-side variables (pose_free / intr_free False)
     img_slices: list[tuple[int, int]]  # (N,) [start, end) of each image's observations
+    terms: tuple[
+        bool, bool, bool
+    ]  # the projection has k1, k2, (p1, p2) terms: the model has them or they are non-zero
     # pairs of observations of one point in two images (oriented img[a] < img[b]), in buckets of
     # image-pair blocks of similar size: (first observations (u, m), second observations (u, m),
     # padded with O; where the entries of each (u, c, c) block product and of its transpose add in
@@ -444,6 +447,17 @@ class _Problem:
     dense_chunks: list[tuple[int, int, int, int]] | None = None
     dense_out: torch.Tensor | None = None
     dense_targets: torch.Tensor | None = None
+
+
+def _distortion_terms(model: CameraModel, params: np.ndarray) -> tuple[bool, bool, bool]:
+    """Whether the projection needs its k1, k2 and (p1, p2) terms: the model has them (they may be
+    refined) or the (C, 8) parameters hold non-zero values there."""
+    model = CameraModel(model)
+    k1 = model in (CameraModel.SIMPLE_RADIAL, CameraModel.RADIAL, CameraModel.OPENCV)
+    k2 = model in (CameraModel.RADIAL, CameraModel.OPENCV)
+    p = model == CameraModel.OPENCV
+    nz = np.any(params[:, 4:8] != 0, axis=0)
+    return bool(k1 or nz[0]), bool(k2 or nz[1]), bool(p or nz[2] or nz[3])
 
 
 def _segment_matrix(group: np.ndarray, n: int, device: torch.device, dtype: torch.dtype) -> torch.Tensor:
@@ -556,6 +570,7 @@ def _build_problem(
         own_targets=T(own_targets.reshape(-1)),
         held=T(np.flatnonzero(~np.r_[pose_free.reshape(-1), intr_free.reshape(-1)])),
         img_slices=[(int(bounds[i]), int(bounds[i + 1])) for i in range(N)],
+        terms=_distortion_terms(cameras.model, cameras.params[cams]),
         pp_buckets=[tuple(T(x) for x in bucket) for bucket in pp_buckets],
     )
     if chunk_of_point is not None:
@@ -588,7 +603,7 @@ def _per_obs(x: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
 
 def _sum_by(segments: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
     """(k, O) per-observation values summed by the (n, O) CSR 0/1 matrix ``segments``: (n, k)."""
-    return segments @ x.T
+    return segments @ x.T.contiguous()
 
 
 def _project(prob: _Problem, R, t, params, X, jacobians: bool) -> torch.Tensor:
@@ -612,20 +627,36 @@ def _project(prob: _Problem, R, t, params, X, jacobians: bool) -> torch.Tensor:
     # one camera: its parameters broadcast as 0-d tensors, no per-observation copy
     cam_params = params[0] if prob.C == 1 else _per_obs(params, prob.cam)
     fx, fy, cx, cy, k1, k2, p1, p2 = cam_params.unbind(0)
+    # distortion terms that are identically zero (by the camera model, see ``_Problem.terms``) are
+    # left out: the same values with fewer passes over the observations
+    has_k1, has_k2, has_p = prob.terms
     xx, yy, xy = x * x, y * y, x * y
     r2 = xx + yy
-    radial = 1.0 + k1 * r2 + k2 * r2 * r2
-    xd = x * radial + 2.0 * p1 * xy + p2 * (r2 + 2.0 * xx)
-    yd = y * radial + p1 * (r2 + 2.0 * yy) + 2.0 * p2 * xy
+    if has_k2:
+        radial = (k2 * r2).add_(k1).mul_(r2).add_(1.0)  # 1 + k1 r2 + k2 r2^2
+    elif has_k1:
+        radial = (k1 * r2).add_(1.0)
+    else:
+        radial = torch.ones_like(r2)
+    xd, yd = x * radial, y * radial
+    if has_p:
+        xd += 2.0 * p1 * xy + p2 * (r2 + 2.0 * xx)
+        yd += p1 * (r2 + 2.0 * yy) + 2.0 * p2 * xy
     if not jacobians:
         return torch.stack([fx * xd + cx, fy * yd + cy]) - prob.uv
     J = torch.empty(2, 10 + k, O, dtype=X.dtype, device=X.device)
     torch.sub(fx * xd + cx, prob.uv[0], out=J[0, 3])
     torch.sub(fy * yd + cy, prob.uv[1], out=J[1, 3])
-    dr = 2.0 * (k1 + 2.0 * k2 * r2)
-    dxx = radial + xx * dr + 2.0 * p1 * y + 6.0 * p2 * x
-    dxy = xy * dr + 2.0 * p1 * x + 2.0 * p2 * y
-    dyy = radial + yy * dr + 6.0 * p1 * y + 2.0 * p2 * x
+    # d (xd, yd) / d (x, y) = [[dxx, dxy], [dxy, dyy]]
+    if has_k2:
+        dr = (4.0 * k2 * r2).add_(2.0 * k1)  # d radial / d r2, times 2
+    else:
+        dr = 2.0 * k1 * torch.ones_like(r2) if has_k1 else torch.zeros_like(r2)
+    dxx, dxy, dyy = torch.addcmul(radial, xx, dr), xy * dr, torch.addcmul(radial, yy, dr)
+    if has_p:
+        dxx += 2.0 * p1 * y + 6.0 * p2 * x
+        dxy += 2.0 * p1 * x + 2.0 * p2 * y
+        dyy += 6.0 * p1 * y + 2.0 * p2 * x
     fxz, fyz = fx * iz, fy * iz
     # d pixel / d X_cam (= d pixel / d t), columns 7:10
     J_cam = J[:, 7:10]
@@ -716,7 +747,7 @@ def _solve_step(prob: _Problem, J: torch.Tensor, wr: torch.Tensor, mu: torch.Ten
     fm = torch.cat([prob.pose_free.reshape(-1), prob.intr_free.reshape(-1)]).to(J.dtype)
 
     # per observation  J_pt^T W [J_pt, r]  (3, 4, O), summed per point: H_pp and g_p
-    T = Jp[0, :, None] * WJ[0, None, :4] + Jp[1, :, None] * WJ[1, None, :4]
+    T = torch.mul(Jp[0, :, None], WJ[0, None, :4]).addcmul_(Jp[1, :, None], WJ[1, None, :4])
     Tp = _sum_by(prob.by_point, T.reshape(12, O)).reshape(P, 3, 4)
     Hpp, gp = Tp[:, :, :3], Tp[:, :, 3] * ptf[:, None]
 
@@ -731,15 +762,13 @@ def _solve_step(prob: _Problem, J: torch.Tensor, wr: torch.Tensor, mu: torch.Ten
     Linv = _cholesky_inverse_factor3(torch.where(prob.pt_free[:, None, None], Hd, eye3)) * ptf[:, None, None]
     Hinv = Linv.transpose(1, 2) @ Linv
     Linv_o = _per_obs(Linv, prob.pt).reshape(3, 3, O)
-    LJ = (
-        Linv_o[:, 0, None] * Jp[:, 0] + Linv_o[:, 1, None] * Jp[:, 1] + Linv_o[:, 2, None] * Jp[:, 2]
-    )  # (3, 2, O)
-    G = LJ[:, 0, None] * WJ[0, None, 5:]
-    G.addcmul_(LJ[:, 1, None], WJ[1, None, 5:])
+    LJ = torch.mul(Linv_o[:, 0, None], Jp[:, 0])  # (3, 2, O)
+    LJ.addcmul_(Linv_o[:, 1, None], Jp[:, 1]).addcmul_(Linv_o[:, 2, None], Jp[:, 2])
+    G = torch.mul(LJ[:, 0, None], WJ[0, None, 5:]).addcmul_(LJ[:, 1, None], WJ[1, None, 5:])
     # the point part of the reduced right-hand side, E Hd^-1 g_p = sum_o J_c^T W u_o per image, with
     # u_o = J_pt Hd^-1 g_p (2,) per observation: one more column of the per-image products below
     h_o = _per_obs((Hinv @ gp[..., None])[..., 0], prob.pt)  # (3, O)
-    u = Jp[:, 0] * h_o[0] + Jp[:, 1] * h_o[1] + Jp[:, 2] * h_o[2]  # (2, O)
+    u = torch.mul(Jp[:, 0], h_o[0]).addcmul_(Jp[:, 1], h_o[1]).addcmul_(Jp[:, 2], h_o[2])  # (2, O)
     torch.mul(u, wr, out=WJ[:, 4])
 
     # each image's own block (its observations are contiguous): D1 = J_c^T W [r, u, J_c] (the
@@ -815,7 +844,7 @@ def _solve_step(prob: _Problem, J: torch.Tensor, wr: torch.Tensor, mu: torch.Ten
     for v in range(1, c):
         Jcd.addcmul_(Jc[:, v], dc_o[v])
     Jcd *= wr
-    Etd = Jp[0] * Jcd[0] + Jp[1] * Jcd[1]  # (3, O)
+    Etd = torch.mul(Jp[0], Jcd[0]).addcmul_(Jp[1], Jcd[1])  # (3, O)
     d_pt = (Hinv @ (-gp - _sum_by(prob.by_point, Etd))[..., None])[..., 0]
 
     # model decrease of the undamped quadratic, -g^T d - 0.5 d^T H d; the step solves the damped

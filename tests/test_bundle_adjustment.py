@@ -170,15 +170,19 @@ def _reference_pixels(R, t, params, X):
     return torch.stack([fx * xd + cx, fy * yd + cy], -1)
 
 
-@pytest.mark.parametrize("model", [CameraModel.SIMPLE_RADIAL, CameraModel.OPENCV])
+@pytest.mark.parametrize(
+    "model", [CameraModel.PINHOLE, CameraModel.SIMPLE_RADIAL, CameraModel.RADIAL, CameraModel.OPENCV]
+)
 def test_fused_jacobians_match_autograd(model):
     # the solver's fused (2, 4 + c, O) tensor against autograd of a plain projection, mapped onto
-    # the free intrinsics (principal point included); the projection against numpy's reference
-    sc = make_scene(4, 6, views_per_point=3, k1=-0.05, model=model, seed=3)
+    # the free intrinsics (principal point included); the projection against numpy's reference.
+    # Each model takes its own branch of the projection (terms a model lacks are left out)
+    k1 = 0.0 if model == CameraModel.PINHOLE else -0.05
+    sc = make_scene(4, 6, views_per_point=3, k1=k1, model=model, seed=3)
     poses, cameras, X = perturb(sc)
-    if model == CameraModel.OPENCV:  # non-zero k2, p1, p2 so that every distortion term is exercised
+    if model in (CameraModel.RADIAL, CameraModel.OPENCV):  # non-zero k2 (and p1, p2): every term exercised
         params = cameras.params.copy()
-        params[:, 5:8] = [0.02, 0.003, -0.002]
+        params[:, 5:8] = [0.02, 0.003, -0.002] if model == CameraModel.OPENCV else [0.02, 0.0, 0.0]
         cameras = Cameras(params, cameras.sizes, model)
     cfg = BAConfig(refine_principal_point=True)
     prob, obs, images, cams = _build_problem(
