@@ -326,8 +326,12 @@ def _plan_dense_chunks(img: np.ndarray, pt: np.ndarray, N: int, c: int, extra: i
             K = np.bincount(chunk_of_point[used], minlength=w.shape[0])
             cols = w * c + extra
             size = int((3 * K * cols).sum())
-            t = float((2.0 * cols**2 * 3 * K).sum()) * _T_FLOP
-            t += w.shape[0] * _T_CHUNK + float((cols**2).sum()) * _T_ADD + 3 * c * O * _T_SCATTER
+            # split products (``_column_parts``): (q + 1) / (2 q) of the flops and outputs
+            q = np.clip((w + extra // 6) // _SPLIT_BLOCKS, 1, 4) if c == 6 else np.ones_like(w)
+            frac = (q + 1) / (2.0 * q)
+            t = float((2.0 * cols**2 * 3 * K * frac).sum()) * _T_FLOP
+            t += float((q * (q + 1) / 2).sum()) * _T_CHUNK + float((cols**2 * frac).sum()) * _T_ADD
+            t += 3 * c * O * _T_SCATTER
             if size <= _DENSE_MAX and t < best_time:
                 best_time, best = t, chunk_of_point
     return best
@@ -382,17 +386,38 @@ def _dense_chunks(
         + np.arange(e)
     )  # (U, 3, e)
     intr = np.where(np.arange(6 * e) < shared_k, 6 * N + np.arange(6 * e), -1)  # -1: padding
+    monotone = b == 6  # the true variables rise along the columns (poses by image, then intrinsics)
     chunks, targets, m0 = [], [], 0
     for q in range(chunk_ids.shape[0]):
         images = keys[starts[q] : starts[q] + w[q]] % N
         var = vmap[images][:, :b].ravel()  # true variable of each column of the chunk
         if e:
             var = np.r_[var, intr]
-        t = var[:, None] * n + var[None, :]
-        targets.append(np.where((var[:, None] < 0) | (var[None, :] < 0), n * n, t).ravel())
-        chunks.append((int(offsets[q]) * b, int(3 * K[q]), int(wb[q]) * b, m0))
-        m0 += var.shape[0] ** 2
+        # the product is symmetric and Cholesky reads the lower triangle only: with rising
+        # variables, the column parts' products P_i^T P_j for i >= j are all that is needed
+        parts = _column_parts(int(wb[q]), monotone)
+        products = []
+        for i in range(len(parts) - 1):
+            for j in range(i + 1):
+                a, bb = var[parts[i] * b : parts[i + 1] * b], var[parts[j] * b : parts[j + 1] * b]
+                t = np.where((a[:, None] < 0) | (bb[None, :] < 0), n * n, a[:, None] * n + bb[None, :])
+                targets.append(t.ravel())
+                products.append(
+                    (int(parts[i]) * b, int(parts[i + 1]) * b, int(parts[j]) * b, int(parts[j + 1]) * b, m0)
+                )
+                m0 += t.size
+        chunks.append((int(offsets[q]) * b, int(3 * K[q]), int(wb[q]) * b, tuple(products)))
     return rows.reshape(-1), point_rows.reshape(-1), used, int(offsets[-1]), chunks, np.concatenate(targets)
+
+
+_SPLIT_BLOCKS = 8  # column blocks per part when a chunk's product is split into its lower triangle
+
+
+def _column_parts(blocks: int, monotone: bool) -> np.ndarray:
+    """Block boundaries of the q column parts of a chunk (q = 1 unless the variables rise along the
+    columns): its product costs ``(q + 1) / (2 q)`` of the full one."""
+    q = min(4, max(1, blocks // _SPLIT_BLOCKS)) if monotone else 1
+    return np.round(np.linspace(0, blocks, q + 1)).astype(np.int64)
 
 
 @dataclass
@@ -444,7 +469,7 @@ class _Problem:
     )
     dense_points: torch.Tensor | None = None  # (U,) the points those rows belong to
     dense_buffer: torch.Tensor | None = None
-    dense_chunks: list[tuple[int, int, int, int]] | None = None
+    dense_chunks: list[tuple[int, int, int, tuple]] | None = None
     dense_out: torch.Tensor | None = None
     dense_targets: torch.Tensor | None = None
 
@@ -816,9 +841,14 @@ def _solve_step(prob: _Problem, J: torch.Tensor, wr: torch.Tensor, mu: torch.Ten
             Gi_pad[:, :, :k] = Gi.index_select(0, prob.dense_points)
             buf.index_copy_(0, prob.dense_point_rows, Gi_pad.reshape(-1, b))
         flat = buf.view(-1)
-        for f0, rows, cols, m0 in prob.dense_chunks:
+        for f0, rows, cols, products in prob.dense_chunks:
             Gd = flat[f0 : f0 + rows * cols].view(rows, cols)
-            torch.mm(Gd.T, Gd, out=out[m0 : m0 + cols * cols].view(cols, cols))
+            for a0, a1, b0, b1, m0 in products:
+                torch.mm(
+                    Gd[:, a0:a1].T,
+                    Gd[:, b0:b1],
+                    out=out[m0 : m0 + (a1 - a0) * (b1 - b0)].view(a1 - a0, b1 - b0),
+                )
         S.index_add_(0, prob.dense_targets, out, alpha=-1.0)
     if prob.pp_buckets:  # blocks of image pairs: - sum G_a^T G_b, gathered per observation pair
         G_pad = _zeros(O + 1, 3, c, like=J)

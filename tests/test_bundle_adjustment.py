@@ -268,6 +268,8 @@ def test_schur_step_matches_dense_normal_equations(model, assembly, num_cameras,
             return first
 
         monkeypatch.setattr(ba_module, "_plan_dense_chunks", per_first_image)
+        # small parts, so that the chunks' products are split into their lower triangles here too
+        monkeypatch.setattr(ba_module, "_SPLIT_BLOCKS", 2)
     sc = make_scene(5, 8, views_per_point=4, k1=-0.05, model=model, seed=2)
     poses, cameras, X = perturb(sc)
     if num_cameras == 2:  # so that the intrinsics couple across cameras as well
@@ -283,6 +285,8 @@ def test_schur_step_matches_dense_normal_equations(model, assembly, num_cameras,
     if assembly == "chunks":
         assert prob.dense_chunks is not None and len(prob.dense_chunks) > 1 and not prob.pp_buckets
         assert (prob.dense_point_rows is not None) == (num_cameras == 1)
+        split = max(len(products) for *_, products in prob.dense_chunks) > 1
+        assert split == (num_cameras == 1)  # per-image intrinsics do not rise along the columns
     args = [torch.tensor(a) for a in (poses.R[images], poses.t[images], cameras.params[cams], X)]
     Jr = _project(prob, *args, jacobians=True)  # (2, [point 3, residual, pose 6, intrinsics k], O)
     k = prob.A.shape[0]
