@@ -449,7 +449,7 @@ class _Problem:
         torch.Tensor
     )  # (N c c,) where each entry of an image's own (c, c) block adds in the flat (n, n) system
     held: torch.Tensor  # indices of the held true camera-side variables (pose_free / intr_free False)
-    img_slices: list[tuple[int, int]]  # (N,) [start, end) of each image's observations
+    img_counts: list[int]  # (N,) number of observations of each image (they are contiguous)
     terms: tuple[
         bool, bool, bool
     ]  # the projection has k1, k2, (p1, p2) terms: the model has them or they are non-zero
@@ -570,7 +570,6 @@ def _build_problem(
         for bi, bj, ia, ib in _pair_buckets(a, b, img[a] * N + img[b], N, pad=O):
             va, vb = vmap[bi][:, :, None], vmap[bj][:, None, :]  # (u, c, 1), (u, 1, c)
             pp_buckets.append((ia, ib, (va * n + vb).ravel(), (vb * n + va).ravel()))
-    bounds = np.r_[0, np.cumsum(np.bincount(img, minlength=N))]
 
     def T(x, dt=torch.long):
         return torch.as_tensor(np.ascontiguousarray(x), dtype=dt, device=device)
@@ -594,7 +593,7 @@ def _build_problem(
         fold=k > 0,
         own_targets=T(own_targets.reshape(-1)),
         held=T(np.flatnonzero(~np.r_[pose_free.reshape(-1), intr_free.reshape(-1)])),
-        img_slices=[(int(bounds[i]), int(bounds[i + 1])) for i in range(N)],
+        img_counts=np.bincount(img, minlength=N).tolist(),
         terms=_distortion_terms(cameras.model, cameras.params[cams]),
         pp_buckets=[tuple(T(x) for x in bucket) for bucket in pp_buckets],
     )
@@ -799,17 +798,17 @@ def _solve_step(prob: _Problem, J: torch.Tensor, wr: torch.Tensor, mu: torch.Ten
     # each image's own block (its observations are contiguous): D1 = J_c^T W [r, u, J_c] (the
     # gradient, E Hd^-1 g_p and the camera Hessian) and, unless the dense chunks hold them,
     # D2 = sum_o G_o^T G_o
-    D1 = _zeros(N, c, 2 + c, like=J)
-    D2 = _zeros(N, c, c, like=J)
-    WJc1 = WJ[:, 3:]
+    # (one batched product of the u and v rows per image, over views from one split)
+    D1r = torch.empty(N, 2, c, 2 + c, dtype=J.dtype, device=J.device)
+    for i, (a, b) in enumerate(zip(Jc.split(prob.img_counts, 2), WJ[:, 3:].split(prob.img_counts, 2))):
+        torch.bmm(a, b.transpose(1, 2), out=D1r[i])
+    D1 = D1r.sum(1)
     dense = prob.dense_chunks is not None
-    for i, (s, e) in enumerate(prob.img_slices):
-        d1 = D1[i]
-        d1.addmm_(Jc[0, :, s:e], WJc1[0, :, s:e].T).addmm_(Jc[1, :, s:e], WJc1[1, :, s:e].T)
-        if not dense:
-            d2 = D2[i]
-            d2.addmm_(G[0, :, s:e], G[0, :, s:e].T).addmm_(G[1, :, s:e], G[1, :, s:e].T)
-            d2.addmm_(G[2, :, s:e], G[2, :, s:e].T)
+    if not dense:
+        D2r = torch.empty(N, 3, c, c, dtype=J.dtype, device=J.device)
+        for i, a in enumerate(G.split(prob.img_counts, 2)):
+            torch.bmm(a, a.transpose(1, 2), out=D2r[i])
+        D2 = D2r.sum(1)
     g_img, H_img = D1[:, :, 0], D1[:, :, 2:]
     diag_img = torch.diagonal(H_img, dim1=-2, dim2=-1)
     rhs_img = D1[:, :, 1] - g_img
