@@ -262,21 +262,25 @@ _T_CHUNK, _T_ADD = 2e-5, 1e-9
 _DENSE_MAX = 2**25  # entries of each dense chunk buffer (256 MiB in float64)
 
 
-def _greedy_chunks(masks: list[int], runs: np.ndarray, order: np.ndarray, P: int, width: int) -> np.ndarray:
-    """(P,) chunk of every point: points taken in ``order`` join the current chunk while the
-    chunk's images (the union of the points' image bit masks) stay at most ``width``. ``masks``
-    are the distinct masks of consecutive points in that order and ``runs`` how many points
-    share each (identical points never cut a chunk, so they are taken together)."""
-    ids = np.empty(len(masks), np.int64)
+def _greedy_chunks(
+    masks: list[int], runs: np.ndarray, width: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Points taken in order join the current chunk while the chunk's images (the union of the
+    points' image bit masks) stay at most ``width``. ``masks`` are the distinct masks of
+    consecutive points in that order and ``runs`` how many points share each (identical points
+    never cut a chunk). Returns the chunk of each mask, and each chunk's images w and points K."""
+    ids, widths = [], []
     cur, q = 0, 0
-    for i, m in enumerate(masks):
+    for m in masks:
         u = cur | m
         if cur and u.bit_count() > width:
+            widths.append(cur.bit_count())
             q, u = q + 1, m
-        cur, ids[i] = u, q
-    chunk = np.zeros(P, np.int64)
-    chunk[order] = np.repeat(ids, runs)
-    return chunk
+        cur = u
+        ids.append(q)
+    widths.append(cur.bit_count())
+    ids = np.asarray(ids, np.int64)
+    return ids, np.asarray(widths, np.int64), np.bincount(ids, weights=runs).astype(np.int64)
 
 
 def _plan_dense_chunks(img: np.ndarray, pt: np.ndarray, N: int, c: int, extra: int = 0) -> np.ndarray | None:
@@ -313,27 +317,34 @@ def _plan_dense_chunks(img: np.ndarray, pt: np.ndarray, N: int, c: int, extra: i
     # two orders: by (first, last) image suits bands of neighbouring views; by the median image
     # first, a point also seen from a few far views (wide-baseline or loop matches) still sits
     # beside the points of its neighbourhood
-    for keys in ((last, first), (last, first, median)):
-        order = np.lexsort((*words.T, *keys))  # points with the same images become neighbours
+    widths = sorted({min(N, int(f * track)) for f in (1.25, 1.5, 2, 3)} - {N})
+    candidates = [(None, N)]  # one chunk of every image, then greedy chunks in two orders
+    for sort_keys in ((last, first), (last, first, median)):
+        order = np.lexsort((*words.T, *sort_keys))  # points with the same images become neighbours
         wo = words[order]
         new = np.r_[True, (wo[1:] != wo[:-1]).any(1)]
         masks = [int.from_bytes(row.tobytes(), "little") for row in wo[new]]
         runs = np.diff(np.r_[np.flatnonzero(new), order.shape[0]])
-        for width in sorted({min(N, int(f * track)) for f in (1.25, 1.5, 2, 3)} | {N}):
-            chunk_of_point = _greedy_chunks(masks, runs, used[order], P, width)
-            keys = np.unique(chunk_of_point[pt] * N + img)  # (chunk, image) pairs present
-            w = np.bincount(keys // N)
-            K = np.bincount(chunk_of_point[used], minlength=w.shape[0])
-            cols = w * c + extra
-            size = int((3 * K * cols).sum())
-            # split products (``_column_parts``): (q + 1) / (2 q) of the flops and outputs
-            q = np.clip((w + extra // 6) // _SPLIT_BLOCKS, 1, 4) if c == 6 else np.ones_like(w)
-            frac = (q + 1) / (2.0 * q)
-            t = float((2.0 * cols**2 * 3 * K * frac).sum()) * _T_FLOP
-            t += float((q * (q + 1) / 2).sum()) * _T_CHUNK + float((cols**2 * frac).sum()) * _T_ADD
-            t += 3 * c * O * _T_SCATTER
-            if size <= _DENSE_MAX and t < best_time:
-                best_time, best = t, chunk_of_point
+        candidates += [((order, runs, masks), width) for width in widths]
+    for cand, width in candidates:
+        if cand is None:
+            ids, w, K = np.zeros(1, np.int64), np.array([N]), np.array([used.shape[0]])
+        else:
+            order, runs, masks = cand
+            ids, w, K = _greedy_chunks(masks, runs, width)
+        cols = w * c + extra
+        size = int((3 * K * cols).sum())
+        # split products (``_column_parts``): (q + 1) / (2 q) of the flops and outputs
+        q = np.clip((w + extra // 6) // _SPLIT_BLOCKS, 1, 4) if c == 6 else np.ones_like(w)
+        frac = (q + 1) / (2.0 * q)
+        t = float((2.0 * cols**2 * 3 * K * frac).sum()) * _T_FLOP
+        t += float((q * (q + 1) / 2).sum()) * _T_CHUNK + float((cols**2 * frac).sum()) * _T_ADD
+        t += 3 * c * O * _T_SCATTER
+        if size <= _DENSE_MAX and t < best_time:
+            best_time = t
+            best = np.zeros(P, np.int64)
+            if cand is not None:
+                best[used[order]] = np.repeat(ids, runs)
     return best
 
 
@@ -385,14 +396,15 @@ def _dense_chunks(
         + w[jp][:, None, None]
         + np.arange(e)
     )  # (U, 3, e)
-    intr = np.where(np.arange(6 * e) < shared_k, 6 * N + np.arange(6 * e), -1)  # -1: padding
+    pad = n * n  # padding columns: any product with them lands at or past entry n n (clamped there)
+    intr = np.where(np.arange(6 * e) < shared_k, 6 * N + np.arange(6 * e), pad)
     monotone = b == 6  # the true variables rise along the columns (poses by image, then intrinsics)
     chunks, targets, m0 = [], [], 0
     for q in range(chunk_ids.shape[0]):
         images = keys[starts[q] : starts[q] + w[q]] % N
         var = vmap[images][:, :b].ravel()  # true variable of each column of the chunk
         if e:
-            var = np.r_[var, intr]
+            var = np.concatenate([var, intr])
         # the product is symmetric and Cholesky reads the lower triangle only: with rising
         # variables, the column parts' products P_i^T P_j for i >= j are all that is needed
         parts = _column_parts(int(wb[q]), monotone)
@@ -400,7 +412,7 @@ def _dense_chunks(
         for i in range(len(parts) - 1):
             for j in range(i + 1):
                 a, bb = var[parts[i] * b : parts[i + 1] * b], var[parts[j] * b : parts[j + 1] * b]
-                t = np.where((a[:, None] < 0) | (bb[None, :] < 0), n * n, a[:, None] * n + bb[None, :])
+                t = np.minimum(a[:, None] * n + bb[None, :], pad)
                 targets.append(t.ravel())
                 products.append(
                     (int(parts[i]) * b, int(parts[i + 1]) * b, int(parts[j]) * b, int(parts[j + 1]) * b, m0)
@@ -413,11 +425,11 @@ def _dense_chunks(
 _SPLIT_BLOCKS = 8  # column blocks per part when a chunk's product is split into its lower triangle
 
 
-def _column_parts(blocks: int, monotone: bool) -> np.ndarray:
+def _column_parts(blocks: int, monotone: bool) -> list[int]:
     """Block boundaries of the q column parts of a chunk (q = 1 unless the variables rise along the
     columns): its product costs ``(q + 1) / (2 q)`` of the full one."""
     q = min(4, max(1, blocks // _SPLIT_BLOCKS)) if monotone else 1
-    return np.round(np.linspace(0, blocks, q + 1)).astype(np.int64)
+    return [(i * blocks + q // 2) // q for i in range(q + 1)]
 
 
 @dataclass
