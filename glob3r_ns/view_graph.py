@@ -5,7 +5,8 @@ Edges come from the frontend's ``PairMatches`` (keyframe i -> frame j, relative 
 sec. "Global initialisation"). Optionally, edges whose relative rotation contradicts most of
 the triangles it closes are dropped first (``rotation_cycle_filter``: a symmetric structure
 matched the wrong way round, e.g. a ~180 deg flip, breaks every loop it is part of, while a
-correct edge closes its loops R_kj R_ji ~ R_ki within a few degrees). Only the largest
+correct edge closes its loops R_kj R_ji ~ R_ki within a few degrees), and an edge on no
+triangle can be tested by the pairs it predicts should match (``closure_check``). Only the largest
 connected component is kept. The initial rotations chain relative rotations along the maximum
 spanning tree over those weights.
 
@@ -15,7 +16,9 @@ Conventions: poses are ``cam_from_world`` (see ``types``); an edge (i < j) store
 
 from __future__ import annotations
 
+import logging
 from collections import deque
+from collections.abc import Callable
 
 import numpy as np
 import scipy.sparse as sp
@@ -23,8 +26,11 @@ from scipy.sparse.csgraph import connected_components
 
 from glob3r_ns.types import PairMatches, Tracks, ViewGraph, ViewGraphEdge
 
+logger = logging.getLogger(__name__)
+
 __all__ = [
     "build_view_graph",
+    "closure_check",
     "initial_rotations",
     "maximum_spanning_tree",
     "rotation_cycle_filter",
@@ -140,6 +146,125 @@ def rotation_cycle_filter(
         if not (keep_connected and splits(int(e))):
             dropped.add(keys[int(e)])
     return dropped
+
+
+def _axis_angle_deg(R: np.ndarray) -> float:
+    """Angle in degrees between the optical axes of two cameras related by R (cam_b_from_cam_a)."""
+    return float(np.degrees(np.arccos(np.clip(R[2, 2], -1.0, 1.0))))
+
+
+def closure_check(
+    rotations: dict[tuple[int, int], np.ndarray],
+    verify: Callable[[int, int], np.ndarray | None],
+    max_error_deg: float = 10.0,
+    min_misses: int = 3,
+    keep_connected: bool = True,
+) -> tuple[set[tuple[int, int]], dict[tuple[int, int], np.ndarray]]:
+    """Edges on no triangle whose implied placement predicts matches that are missing.
+
+    ``rotation_cycle_filter`` cannot judge an edge that closes no triangle; on a symmetric object
+    such an edge is often the one wrong pair joining two groups of views (a ~180 deg flip), with
+    no correct pair to outvote it. It can still be tested by what it predicts (the "missing
+    correspondences" argument of Zach et al., CVPR 2008). Chaining through an edge (a, b),
+    ``R_lk = R_lb R_ba R_ak`` places every neighbour k of a (or a itself) against every
+    neighbour l of b (or b). A pair (k, l) predicted to look in directions closer than the
+    graph's median edge does (half of the verified pairs are wider) is one that should match, so
+    it is verified now, ``verify(k, l)`` (k < l) returning its ``R_lk`` or None. It *supports*
+    the edge when its rotation is within ``max_error_deg`` of the prediction, and is a *miss*
+    when it does not verify; a pair that verifies with another rotation counts as neither (the
+    views overlap; the chained prediction carries the error of three pairs). For a flip the
+    predicted neighbours are views of the far side of the object and do not match, while for a
+    correct edge a predicted-close pair fails only now and then: each miss is evidence against
+    the edge and a single support is strong evidence for it. So an edge with at least
+    ``min_misses`` misses and no support is dropped; greedily, most misses first, re-testing the
+    others without it (a flip also spoils the predictions of its neighbours' edges), and with
+    ``keep_connected`` never when that would disconnect its two images.
+
+    rotations: (a, b) with a < b -> (3, 3) ``R_ba`` (cam_b_from_cam_a).
+    Returns (dropped (a, b) keys, supporting pairs (k, l), k < l, not in ``rotations`` -> their
+    verified ``R_lk``, for the edges that were kept).
+    """
+    keys = sorted(rotations)
+    if not keys:
+        return set(), {}
+    adj: dict[int, set[int]] = {}
+    for a, b in keys:
+        adj.setdefault(a, set()).add(b)
+        adj.setdefault(b, set()).add(a)
+    # pairs closer than this are squarely in the range where this graph's pairs match
+    reference = float(np.median([_axis_angle_deg(np.asarray(rotations[k])) for k in keys]))
+    tested: dict[tuple[int, int], np.ndarray | None] = {}
+    dropped: set[tuple[int, int]] = set()
+    protected: set[tuple[int, int]] = set()
+
+    def rel(x: int, y: int) -> np.ndarray:
+        """cam_y_from_cam_x from the edge (x, y)."""
+        return np.asarray(rotations[(x, y)]) if x < y else np.asarray(rotations[(y, x)]).T
+
+    def test(a: int, b: int) -> tuple[int, dict[tuple[int, int], np.ndarray]]:
+        """(misses, supporting pairs) of edge (a, b), predicting only through edges that have not
+        failed the test (dropped, or kept only to stay connected)."""
+        failed = dropped | protected
+        na = {k for k in adj[a] if (min(a, k), max(a, k)) not in failed}
+        nb = {k for k in adj[b] if (min(b, k), max(b, k)) not in failed}
+        if na & nb:
+            return 0, {}  # on a triangle: the cycle filter's job
+        R_ba = rel(a, b)
+        miss, support = 0, {}
+        for k in sorted({a} | (na - {b})):
+            R_ak = np.eye(3) if k == a else rel(k, a)
+            for l in sorted({b} | (nb - {a})):
+                if (k, l) == (a, b):
+                    continue
+                R_lk = (np.eye(3) if l == b else rel(b, l)) @ R_ba @ R_ak
+                if _axis_angle_deg(R_lk) >= reference:
+                    continue
+                key, pred = ((k, l), R_lk) if k < l else ((l, k), R_lk.T)
+                if key in rotations:
+                    if key in failed:
+                        continue
+                    obs = np.asarray(rotations[key])
+                else:
+                    if key not in tested:
+                        tested[key] = verify(*key)
+                    obs = tested[key]
+                if obs is None:
+                    miss += 1
+                elif _angle_deg(obs @ pred.T) <= max_error_deg:
+                    support[key] = obs
+        return miss, support
+
+    def splits(e: tuple[int, int]) -> bool:
+        """Whether removing edge e (besides the dropped ones) disconnects its two images."""
+        a, b = e
+        seen, stack = {a}, [a]
+        while stack:
+            x = stack.pop()
+            for y in adj[x]:
+                k = (min(x, y), max(x, y))
+                if y not in seen and k not in dropped and k != e:
+                    if y == b:
+                        return False
+                    seen.add(y)
+                    stack.append(y)
+        return True
+
+    while True:
+        results = {e: test(*e) for e in keys if e not in dropped and e not in protected}
+        bad = [e for e, (miss, support) in results.items() if miss >= min_misses and not support]
+        if not bad:
+            break
+        worst = min(bad, key=lambda e: (-results[e][0], e))
+        if keep_connected and splits(worst):
+            protected.add(worst)
+            continue
+        logger.debug("closure check: drop %s (%d misses)", worst, results[worst][0])
+        dropped.add(worst)
+    added: dict[tuple[int, int], np.ndarray] = {}
+    for e in keys:
+        if e not in dropped:
+            added.update({k: v for k, v in test(*e)[1].items() if k not in rotations})
+    return dropped, added
 
 
 def build_view_graph(

@@ -13,6 +13,7 @@ from glob3r_ns.geometry import relative_pose, so3_exp
 from glob3r_ns.types import PairMatches, Tracks, ViewGraph, ViewGraphEdge
 from glob3r_ns.view_graph import (
     build_view_graph,
+    closure_check,
     initial_rotations,
     maximum_spanning_tree,
     rotation_cycle_filter,
@@ -220,3 +221,71 @@ def test_cycle_filter_keeps_a_bridge_even_when_its_triangles_fail():
     dropped = rotation_cycle_filter(rotations, 10.0)
     assert len(dropped) == 1 and dropped <= {(0, 1), (0, 2), (1, 2)}
     assert len(rotation_cycle_filter(rotations, 10.0, keep_connected=False)) == 3
+
+
+def _orbit(azimuths_deg) -> np.ndarray:
+    """cam_from_world rotations of cameras on a horizontal circle, all looking at its centre."""
+    out = []
+    for phi in np.radians(np.asarray(azimuths_deg, dtype=np.float64)):
+        z = -np.array([np.cos(phi), np.sin(phi), 0.0])  # forward, to the centre
+        y = np.array([0.0, 0.0, -1.0])  # down
+        out.append(np.stack([np.cross(y, z), y, z]))
+    return np.stack(out)
+
+
+def _orbit_verify(R: np.ndarray, max_angle_deg: float = 45.0, calls: list | None = None):
+    """A stand-in for matching: a pair verifies (with its true rotation) when the two cameras look
+    within ``max_angle_deg`` of each other, else it does not."""
+
+    def verify(k: int, l: int):
+        if calls is not None:
+            calls.append((k, l))
+        R_lk = R[l] @ R[k].T
+        return R_lk if np.degrees(np.arccos(np.clip(R_lk[2, 2], -1, 1))) < max_angle_deg else None
+
+    return verify
+
+
+def _two_groups(with_true_bridge: bool) -> tuple[np.ndarray, dict]:
+    """Cameras 0-4 at azimuth 0..80 and 5-9 at 130..210 (20 deg steps), each group a strip of
+    triangles; (4, 5) is the correct pair between them (50 deg) and (0, 7) a symmetric flip that
+    places 7 (at 170 deg) as if it were at 350 deg, 10 deg from camera 0."""
+    az = [0, 20, 40, 60, 80, 130, 150, 170, 190, 210]
+    R = _orbit(az)
+    edges = [(g + k, g + k + s) for g in (0, 5) for s in (1, 2) for k in range(5 - s)]
+    if with_true_bridge:
+        edges.append((4, 5))
+    rotations = {(a, b): R[b] @ R[a].T for a, b in edges}
+    rotations[(0, 7)] = _orbit([170 + 180])[0] @ R[0].T
+    return R, rotations
+
+
+def test_closure_check_drops_a_flip_and_keeps_the_correct_pair():
+    R, rotations = _two_groups(with_true_bridge=True)
+    assert rotation_cycle_filter(rotations, 10.0) == set()  # both on no triangle: unjudged
+    calls: list = []
+    dropped, added = closure_check(rotations, _orbit_verify(R, calls=calls), 10.0)
+    assert dropped == {(0, 7)}
+    # the flip predicts that the neighbours of 7 look close to 0 and 1: those were tried
+    assert calls and all(b in range(5, 10) and a in range(5) for a, b in calls)
+    assert added == {}
+
+
+def test_closure_check_never_disconnects_unless_asked():
+    R, rotations = _two_groups(with_true_bridge=False)
+    verify = _orbit_verify(R)
+    assert closure_check(rotations, verify, 10.0)[0] == set()  # the flip is the only bridge
+    assert closure_check(rotations, verify, 10.0, keep_connected=False)[0] == {(0, 7)}
+
+
+def test_closure_check_returns_the_pairs_that_agree():
+    """A chain that zig-zags (0, 20, 5, 25, 10 deg): every edge is on no triangle, and pairs two
+    apart look closer than the edges; they verify in agreement, so nothing is dropped and they are
+    returned as new pairs with their rotations."""
+    R = _orbit([0, 20, 5, 25, 10])
+    rotations = {(k, k + 1): R[k + 1] @ R[k].T for k in range(4)}
+    dropped, added = closure_check(rotations, _orbit_verify(R), 10.0)
+    assert dropped == set()
+    assert {(0, 2), (1, 3), (2, 4)} <= set(added)
+    for (a, b), R_ba in added.items():
+        np.testing.assert_allclose(R_ba, R[b] @ R[a].T, atol=1e-9)
