@@ -206,7 +206,8 @@ def test_exhaustive_candidates_are_nearest_neighbours_and_connected():
 @pytest.mark.realdata
 def test_lego_exhaustive_window_is_connected_and_mostly_right():
     """The symmetric, unordered lego orbit: one exhaustive window must connect all 40 images, with
-    few wrong (flipped) pairs left after verification and the triangle check."""
+    few wrong pairs and no flipped one left after verification and the triangle and closure
+    checks."""
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
 
@@ -234,3 +235,7 @@ def test_lego_exhaustive_window_is_connected_and_mostly_right():
     assert len(pred.matches) >= 60
     # the focal is a prior here (orbits do not fix it), so correct pairs are off by a few degrees
     assert np.mean(errs > 30.0) < 0.1, np.sort(errs)[-10:]
+    # flips (views from opposite sides matched on the symmetric structure) are rejected: by the
+    # triangle check, or, on no triangle, by the closure check, which only keeps one where that
+    # would split the window
+    assert np.sum(errs > 90.0) == 0, np.sort(errs)[-10:]

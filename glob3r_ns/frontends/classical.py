@@ -34,6 +34,9 @@ with fewer than ``min_verified_partners`` verified pairs tries its next best par
 the pairs whose rotation breaks most of the triangles they close are dropped
 (``view_graph.rotation_cycle_filter``, never disconnecting the window): on symmetric objects a
 pair can verify with its epipolar geometry fitted to the mirrored structure (~180 deg flips).
+A flip on no triangle (often the only pairs joining two groups of views) is caught before and
+after that by what it predicts (``view_graph.closure_check``): chained through it, neighbours of
+its two images that should look in close directions are matched, and do not verify.
 
 Speed: SIFT runs on a grey copy of at most ``sift_max_side`` pixels per side, cropped to the box
 of non-uniform pixels (a rendered object on a plain background costs only its own area); the
@@ -53,7 +56,7 @@ import torch
 from glob3r_ns.calibration import estimate_shared_focal
 from glob3r_ns.geometry import project_to_so3
 from glob3r_ns.types import FramePrior, ImageSet, PairMatches, Window, WindowPrediction
-from glob3r_ns.view_graph import rotation_cycle_filter
+from glob3r_ns.view_graph import closure_check, rotation_cycle_filter
 from glob3r_ns.windows import select_keyframes
 
 __all__ = ["ClassicalFrontend", "ClassicalFrontendConfig", "Features", "PairGeometry"]
@@ -98,6 +101,17 @@ class ClassicalFrontendConfig:
     """Exhaustive windows: drop pairs whose relative rotation breaks most of the triangles it
     closes by more than this (``view_graph.rotation_cycle_filter``; rejects symmetric flips
     before they reach the tracks). None disables the check."""
+    closure_min_misses: int | None = 3
+    """Exhaustive windows, before and after the triangle check: a pair on no triangle is tested
+    by the pairs its rotation predicts to look in close directions (``view_graph.closure_check``:
+    each neighbour of one image, chained through the pair, against each neighbour of the other;
+    those predicted closer than the window's median pair are matched and verified now). It is
+    dropped when at least this many of them fail to verify and none agrees with the prediction
+    (never disconnecting the window); pairs that verify in agreement are kept as new pairs. On
+    nerf_synthetic_lego this drops the three flips that joined a group of 9 views (placed
+    mirrored) to the others, so that the triangle check keeps the correct, if rough, pair that
+    it dropped before (measured AUC@30 0.511 -> 0.795). None disables the test (it needs
+    ``max_cycle_error_deg``, its agreement threshold)."""
     ransac_threshold_px: float = 1.5
     """Epipolar inlier threshold in pixels (of the working resolution)."""
     ransac_confidence: float = 0.999
@@ -513,6 +527,37 @@ class ClassicalFrontend:
                         break
         return extra
 
+    def _closure_check(
+        self,
+        images: ImageSet,
+        matches: list[PairMatches],
+        Ks: dict[int, np.ndarray],
+        rejected: frozenset[tuple[int, int]] | set[tuple[int, int]] = frozenset(),
+    ) -> list[PairMatches]:
+        """``matches`` without the pairs ``view_graph.closure_check`` rejects, plus the pairs it
+        verified in agreement with the ones it kept (except ``rejected`` ones, which the triangle
+        check dropped: they still count as support)."""
+        found: dict[tuple[int, int], PairMatches] = {}
+
+        def verify(k: int, l: int) -> np.ndarray | None:
+            g = self.pair(images, k, l)
+            m = None if g is None else self._pose(images, g, Ks)
+            if m is None:
+                return None
+            found[(k, l)] = m  # g.i = k < l: R_ji is cam_l_from_cam_k
+            return m.R_ji
+
+        rotations = {
+            (m.i, m.j) if m.i < m.j else (m.j, m.i): m.R_ji if m.i < m.j else m.R_ji.T for m in matches
+        }
+        drop, added = closure_check(
+            rotations, verify, self.config.max_cycle_error_deg, self.config.closure_min_misses
+        )
+        if drop or added:
+            logger.debug("closure check: dropped %s, added %s", sorted(drop), sorted(added))
+        kept = [m for m in matches if (min(m.i, m.j), max(m.i, m.j)) not in drop]
+        return kept + [found[k] for k in sorted(added) if k not in rejected]
+
     # ---- keyframes ------------------------------------------------------------------------
     def coverage(self, images: ImageSet, frame: int, keyframes: tuple[int, ...]) -> float:
         """Fraction of ``frame``'s feature-holding grid cells that hold a verified match into
@@ -583,11 +628,20 @@ class ClassicalFrontend:
                 continue
             matches.append(m if m.i == a else self._swap(m))
         if pairing == "all" and self.config.max_cycle_error_deg is not None:
+            closure = self.config.closure_min_misses is not None
+            # The closure test runs before the triangle check, so that what the triangle check's
+            # "never disconnect" keeps is a pair that passed the closure test rather than a flip
+            # it could not judge (a flip on no triangle is what joins the two sides of a symmetric
+            # object otherwise), and again after it, for the pairs it left on no triangle.
+            if closure:
+                matches = self._closure_check(images, matches, Ks)
             rotations = {
                 (m.i, m.j) if m.i < m.j else (m.j, m.i): m.R_ji if m.i < m.j else m.R_ji.T for m in matches
             }
             drop = rotation_cycle_filter(rotations, self.config.max_cycle_error_deg)
             matches = [m for m in matches if (min(m.i, m.j), max(m.i, m.j)) not in drop]
+            if closure:
+                matches = self._closure_check(images, matches, Ks, rejected=drop)
         priors = {f: FramePrior(frame=f, K=Ks[int(images.camera_of_image[f])].copy()) for f in frames}
         logger.debug(
             "window %d: %d frames, %d keyframes, %d/%d pairs verified",
