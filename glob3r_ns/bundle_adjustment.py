@@ -470,18 +470,19 @@ class _Problem:
     # padded with O; where the entries of each (u, c, c) block product and of its transpose add in
     # the flat (n, n) system (u c c,) each)
     pp_buckets: list[tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]]
-    # or, when cheaper (``_plan_dense_chunks``), dense chunks instead of the pairs (pp_buckets empty):
-    # the buffer row (3 O,) of each observation's three G rows (observation-major), the buffer of
-    # all chunks' (3 K, w c) matrices as (rows, c) (zero outside those rows), per chunk
-    # (first row, 3 K, w, offset of its (w c)^2 product in dense_out), and where each entry of
-    # dense_out adds in the flattened (n, n) system
+    # or, when cheaper (``_plan_dense_chunks``), dense chunks instead of the pairs (pp_buckets
+    # empty), see ``_dense_chunks``: the buffer row (3 O,) of each observation's three G rows
+    # (observation-major); with one shared camera the rows (3 U e,) of the intrinsic blocks of the
+    # used points (U,); the buffer of all chunks' matrices (zero outside those rows); per chunk
+    # (first flat entry, rows, columns, its products (column ranges of both factors, offset in
+    # dense_out)); the products as views (A^T, B, out) of the buffer and of dense_out; and where
+    # each entry of dense_out adds in the flattened (n, n) system
     dense_rows: torch.Tensor | None = None
-    dense_point_rows: torch.Tensor | None = (
-        None  # with one shared camera: rows of the points' intrinsic blocks
-    )
-    dense_points: torch.Tensor | None = None  # (U,) the points those rows belong to
+    dense_point_rows: torch.Tensor | None = None
+    dense_points: torch.Tensor | None = None
     dense_buffer: torch.Tensor | None = None
     dense_chunks: list[tuple[int, int, int, tuple]] | None = None
+    dense_products: list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]] | None = None
     dense_out: torch.Tensor | None = None
     dense_targets: torch.Tensor | None = None
 
@@ -620,6 +621,15 @@ def _build_problem(
         prob.dense_chunks = chunks
         prob.dense_out = torch.empty(targets.shape[0], dtype=dtype, device=device)  # overwritten
         prob.dense_targets = T(targets)
+        # the operands and outputs of every product are views of these two persistent buffers:
+        # made once here, so each step's products are one call each
+        flat, out = prob.dense_buffer.view(-1), prob.dense_out
+        prob.dense_products = []
+        for f0, rows, cols, products in chunks:
+            Gd = flat[f0 : f0 + rows * cols].view(rows, cols)
+            for a0, a1, b0, b1, m0 in products:
+                o = out[m0 : m0 + (a1 - a0) * (b1 - b0)].view(a1 - a0, b1 - b0)
+                prob.dense_products.append((Gd[:, a0:a1].T, Gd[:, b0:b1], o))
     return prob, obs, images, cams
 
 
@@ -851,15 +861,8 @@ def _solve_step(prob: _Problem, J: torch.Tensor, wr: torch.Tensor, mu: torch.Ten
             )
             Gi_pad[:, :, :k] = Gi.index_select(0, prob.dense_points)
             buf.index_copy_(0, prob.dense_point_rows, Gi_pad.reshape(-1, b))
-        flat = buf.view(-1)
-        for f0, rows, cols, products in prob.dense_chunks:
-            Gd = flat[f0 : f0 + rows * cols].view(rows, cols)
-            for a0, a1, b0, b1, m0 in products:
-                torch.mm(
-                    Gd[:, a0:a1].T,
-                    Gd[:, b0:b1],
-                    out=out[m0 : m0 + (a1 - a0) * (b1 - b0)].view(a1 - a0, b1 - b0),
-                )
+        for a, b_, o in prob.dense_products:
+            torch.mm(a, b_, out=o)
         S.index_add_(0, prob.dense_targets, out, alpha=-1.0)
     if prob.pp_buckets:  # blocks of image pairs: - sum G_a^T G_b, gathered per observation pair
         G_pad = _zeros(O + 1, 3, c, like=J)
