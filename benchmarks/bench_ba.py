@@ -4,8 +4,9 @@ Same cameras (SIMPLE_RADIAL, shared), points, observations, robust loss, refined
 (focal + k1, principal point fixed), gauge fixing of the same kind (one pose + one translation
 coordinate held; COLMAP's TWO_CAMS_FROM_WORLD may pick other images, the cost is gauge-invariant),
 stopping tolerances (function 1e-6, parameter 1e-8, gradient 1e-10, 100 iterations) and thread
-count. Ceres time is ``BundleAdjuster.solve()`` only; ours is the whole ``bundle_adjust`` call
-(set-up and conversion included). Each solver runs ``--repeats`` times, alternating with the
+count. Both times are whole calls from the problem to the result: Ceres' is building the
+problem (``create_default_bundle_adjuster``) and ``solve()``, printed beside ``solve()`` alone;
+ours is the whole ``bundle_adjust`` call (its set-up and conversions included). Each solver runs ``--repeats`` times, alternating with the
 other on the same problem, and the fastest run of each is reported (the machine's speed drifts
 by tens of percent over minutes; alternating and taking the minimum keeps the ratio fair). Prints
 a table and one line of median ratios.
@@ -87,12 +88,14 @@ def run_ceres(rec: pycolmap.Reconstruction, cfg: BAConfig, threads: int):
     for image_id in rec.reg_image_ids():
         config.add_image(image_id)
     config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
-    adjuster = pycolmap.create_default_bundle_adjuster(options, config, rec)
     t0 = time.perf_counter()
+    adjuster = pycolmap.create_default_bundle_adjuster(options, config, rec)  # builds the ceres::Problem
+    t1 = time.perf_counter()
     summary = adjuster.solve()
-    elapsed = time.perf_counter() - t0
+    t2 = time.perf_counter()
     cs = summary.ceres_summary
-    return elapsed, cs.final_cost, cs.initial_cost, cs.num_successful_steps + cs.num_unsuccessful_steps
+    its = cs.num_successful_steps + cs.num_unsuccessful_steps
+    return t2 - t0, t2 - t1, cs.final_cost, cs.initial_cost, its
 
 
 def run_ours(poses, cameras, cam_of_image, points, tracks, cfg: BAConfig):
@@ -143,33 +146,35 @@ def main() -> None:
         return
 
     header = (
-        f"{'cams':>5} {'points':>7} {'obs':>8} {'ceres s':>8} {'ceres cost':>12} {'it':>3} "
+        f"{'cams':>5} {'points':>7} {'obs':>8} {'ceres s':>8} {'solve s':>8} {'ceres cost':>12} {'it':>3} "
         f"{'ours s':>8} {'ours cost':>12} {'it':>3} {'cost ratio':>10} {'time ratio':>10}"
     )
     print(header)
-    cost_ratios, time_ratios = [], []
+    cost_ratios, time_ratios, solve_ratios = [], [], []
     for n in args.sizes:
         scene = make_scene(n, args.points_per_image, args.views_per_point, args.noise_px, k1=-0.05, seed=n)
         poses, cameras, points = perturb(scene, seed=n + 1)
-        t_c = t_o = float("inf")
+        t_c = t_s = t_o = float("inf")
         for _ in range(max(1, args.repeats)):
             rec = to_colmap(poses, cameras, points, scene.tracks)  # Ceres refines it in place
-            t, cost_c, init_c, it_c = run_ceres(rec, cfg, args.threads)
-            t_c = min(t_c, t)
+            t, ts, cost_c, init_c, it_c = run_ceres(rec, cfg, args.threads)
+            t_c, t_s = min(t_c, t), min(t_s, ts)
             t, res = run_ours(poses, cameras, scene.camera_of_image, points, scene.tracks, cfg)
             t_o = min(t_o, t)
         if abs(init_c - res.initial_cost) > 1e-6 * init_c:
             print(f"warning: initial costs differ (ceres {init_c:.6g}, ours {res.initial_cost:.6g})")
         cost_ratios.append(res.final_cost / cost_c)
         time_ratios.append(t_o / t_c)
+        solve_ratios.append(t_o / t_s)
         print(
-            f"{n:5d} {scene.tracks.num_points:7d} {scene.tracks.num_observations:8d} {t_c:8.3f} {cost_c:12.4f} "
+            f"{n:5d} {scene.tracks.num_points:7d} {scene.tracks.num_observations:8d} {t_c:8.3f} {t_s:8.3f} {cost_c:12.4f} "
             f"{it_c:3d} {t_o:8.3f} {res.final_cost:12.4f} {res.iterations:3d} {cost_ratios[-1]:10.5f} "
             f"{time_ratios[-1]:10.3f}"
         )
     print(
         f"ours/ceres: final cost ratio median {np.median(cost_ratios):.5f} (max {max(cost_ratios):.5f}), "
-        f"wall time ratio median {np.median(time_ratios):.3f} (max {max(time_ratios):.3f}), threads={args.threads}, "
+        f"wall time ratio median {np.median(time_ratios):.3f} (max {max(time_ratios):.3f}; against Ceres' "
+        f"solve() alone {np.median(solve_ratios):.3f}, max {max(solve_ratios):.3f}), threads={args.threads}, "
         f"fastest of {max(1, args.repeats)} alternating runs"
     )
 

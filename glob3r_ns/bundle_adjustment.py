@@ -934,6 +934,12 @@ def bundle_adjust(
         return _bundle_adjust(poses, cameras, camera_of_image, points, tracks, config, dtype, device)
 
 
+def _select_on_host(device: torch.device) -> bool:
+    """Whether the LM loop may read flags on the host every iteration (the CPU, where that costs
+    nothing) rather than select between states on the device (accelerators, no sync per step)."""
+    return device.type == "cpu"
+
+
 @contextmanager
 def _threads(num: int):
     """Run with ``num`` torch CPU threads (0: unchanged), restoring the previous count."""
@@ -959,7 +965,8 @@ def _bundle_adjust(poses, cameras, camera_of_image, points, tracks, config, dtyp
     if obs.shape[0] == 0:
         return BAResult(poses, cameras, np.array(points, np.float64), 0.0, 0.0, 0, residuals, True)
 
-    check_every = config.check_every or (1 if device.type == "cpu" else 10)
+    on_host = _select_on_host(device)
+    check_every = config.check_every or (1 if on_host else 10)
     Jr = _project(prob, R, t, params, X, jacobians=True)
     cost, wr = _cost(prob, Jr[:, 3], config)
     initial_cost = cost
@@ -995,7 +1002,7 @@ def _bundle_adjust(poses, cameras, camera_of_image, points, tracks, config, dtyp
         done = done | newly
         # keep the linearisation of the accepted point; on the CPU, where reading a flag costs
         # nothing, choose on the host instead of selecting every entry on the device
-        if device.type == "cpu":
+        if on_host:
             if bool(accept):
                 Jr, wr = J_new, wr_new
         else:

@@ -479,6 +479,21 @@ def test_inputs_not_modified_and_bad_input_rejected(scene):
         bundle_adjust(poses, cameras, scene.camera_of_image, X, scene.tracks, BAConfig(loss="l1"))
 
 
+@pytest.mark.parametrize("check_every", [1, 10])
+def test_device_path_without_host_reads_matches(scene, monkeypatch, check_every):
+    # the loop CUDA runs (state selected on the device with torch.where, the flag read every
+    # check_every iterations), run here on the CPU: the same iterations and result
+    poses, cameras, X = perturb(scene, seed=4)
+    cfg = BAConfig(check_every=check_every)
+    host = bundle_adjust(poses, cameras, scene.camera_of_image, X, scene.tracks, cfg)
+    monkeypatch.setattr(ba_module, "_select_on_host", lambda device: False)
+    dev = bundle_adjust(poses, cameras, scene.camera_of_image, X, scene.tracks, cfg)
+    assert dev.iterations == host.iterations and dev.converged == host.converged
+    assert dev.final_cost == pytest.approx(host.final_cost, rel=1e-12)
+    np.testing.assert_allclose(dev.points, host.points, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(dev.poses.t, host.poses.t, rtol=0, atol=1e-9)
+
+
 @pytest.mark.cuda
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
 def test_cuda_matches_cpu(scene):
