@@ -47,7 +47,7 @@ from __future__ import annotations
 import logging
 import warnings
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import torch
@@ -485,6 +485,17 @@ class _Problem:
     dense_products: list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]] | None = None
     dense_out: torch.Tensor | None = None
     dense_targets: torch.Tensor | None = None
+    # buffers of the largest per-step tensors, made on first use and reused by every step: steps
+    # then allocate little, so the C heap is not trimmed and faulted in again every iteration
+    workspace: dict = field(default_factory=dict)
+
+
+def _ws(prob: _Problem, name: str, shape: tuple[int, ...], like: torch.Tensor) -> torch.Tensor:
+    """The problem's persistent buffer ``name`` of this shape (contents undefined)."""
+    buf = prob.workspace.get(name)
+    if buf is None or buf.shape != shape:
+        buf = prob.workspace[name] = torch.empty(shape, dtype=like.dtype, device=like.device)
+    return buf
 
 
 def _distortion_terms(model: CameraModel, params: np.ndarray) -> tuple[bool, bool, bool]:
@@ -637,22 +648,24 @@ def _build_problem(
 # The solver (torch, on the device)
 
 
-def _gather(table: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
-    """``table[:, index]`` for a (k, n) table and an (O,) index: (k, O)."""
-    return torch.index_select(table, 1, index)
+def _per_obs(x: torch.Tensor, index: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tensor:
+    """(n, *s) per-image / per-camera / per-point values -> (prod(s), O) in observation layout
+    (into ``out`` when given)."""
+    table = x.reshape(x.shape[0], -1).T.contiguous()
+    return (
+        torch.index_select(table, 1, index) if out is None else torch.index_select(table, 1, index, out=out)
+    )
 
 
-def _per_obs(x: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
-    """(n, *s) per-image / per-camera / per-point values -> (prod(s), O) in observation layout."""
-    return _gather(x.reshape(x.shape[0], -1).T.contiguous(), index)
+def _sum_by(segments: torch.Tensor, x: torch.Tensor, buf: torch.Tensor | None = None) -> torch.Tensor:
+    """(k, O) per-observation values summed by the (n, O) CSR 0/1 matrix ``segments``: (n, k).
+    ``buf``: an (O, k) buffer for the transposed copy the sparse product reads."""
+    return segments @ (x.T.contiguous() if buf is None else buf.copy_(x.T))
 
 
-def _sum_by(segments: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
-    """(k, O) per-observation values summed by the (n, O) CSR 0/1 matrix ``segments``: (n, k)."""
-    return segments @ x.T.contiguous()
-
-
-def _project(prob: _Problem, R, t, params, X, jacobians: bool) -> torch.Tensor:
+def _project(
+    prob: _Problem, R, t, params, X, jacobians: bool, out: torch.Tensor | None = None
+) -> torch.Tensor:
     """Residuals ``projected - observed`` (2, O), or with ``jacobians`` the (2, 4 + c, O) tensor:
     for the u and v rows of every observation the columns ``[point (3), residual (1), rotation
     update (3), translation (3), free intrinsics (k)]``. Observation-last ("structure of arrays")
@@ -661,8 +674,10 @@ def _project(prob: _Problem, R, t, params, X, jacobians: bool) -> torch.Tensor:
     tests)."""
     O = prob.pt.shape[0]
     k = len(prob.intr_cols)
-    Xo = _per_obs(X, prob.pt)  # (3, O)
-    Ro = _per_obs(R, prob.img).view(3, 3, O)  # R[a, b] of each observation's image
+    Xo = _per_obs(X, prob.pt, _ws(prob, "Xo", (3, O), X))  # (3, O)
+    Ro = _per_obs(R, prob.img, _ws(prob, "Ro", (9, O), X)).view(
+        3, 3, O
+    )  # R[a, b] of each observation's image
     RX = Ro[:, 0] * Xo[0]
     RX.addcmul_(Ro[:, 1], Xo[1]).addcmul_(Ro[:, 2], Xo[2])
     Xc = RX.add_(_per_obs(t, prob.img)) if not jacobians else RX + _per_obs(t, prob.img)
@@ -690,7 +705,7 @@ def _project(prob: _Problem, R, t, params, X, jacobians: bool) -> torch.Tensor:
         yd += p1 * (r2 + 2.0 * yy) + 2.0 * p2 * xy
     if not jacobians:
         return torch.stack([fx * xd + cx, fy * yd + cy]) - prob.uv
-    J = torch.empty(2, 10 + k, O, dtype=X.dtype, device=X.device)
+    J = torch.empty(2, 10 + k, O, dtype=X.dtype, device=X.device) if out is None else out
     torch.sub(fx * xd + cx, prob.uv[0], out=J[0, 3])
     torch.sub(fy * yd + cy, prob.uv[1], out=J[1, 3])
     # d (xd, yd) / d (x, y) = [[dxx, dxy], [dxy, dyy]]
@@ -785,7 +800,7 @@ def _solve_step(prob: _Problem, J: torch.Tensor, wr: torch.Tensor, mu: torch.Ten
     O = J.shape[2]
     n = 6 * N + k * C
     # weighted [J_pt (3), r (1), u (1, below), J_c (c)]: u is filled once the points are factored
-    WJ = torch.empty(2, 5 + c, O, dtype=J.dtype, device=J.device)
+    WJ = _ws(prob, "WJ", (2, 5 + c, O), J)
     torch.mul(J[:, :4], wr, out=WJ[:, :4])
     torch.mul(J[:, 4:], wr, out=WJ[:, 5:])
     Jp, Jc = J[:, :3], J[:, 4:]
@@ -793,8 +808,9 @@ def _solve_step(prob: _Problem, J: torch.Tensor, wr: torch.Tensor, mu: torch.Ten
     fm = torch.cat([prob.pose_free.reshape(-1), prob.intr_free.reshape(-1)]).to(J.dtype)
 
     # per observation  J_pt^T W [J_pt, r]  (3, 4, O), summed per point: H_pp and g_p
-    T = torch.mul(Jp[0, :, None], WJ[0, None, :4]).addcmul_(Jp[1, :, None], WJ[1, None, :4])
-    Tp = _sum_by(prob.by_point, T.reshape(12, O)).reshape(P, 3, 4)
+    T = torch.mul(Jp[0, :, None], WJ[0, None, :4], out=_ws(prob, "T", (3, 4, O), J))
+    T.addcmul_(Jp[1, :, None], WJ[1, None, :4])
+    Tp = _sum_by(prob.by_point, T.reshape(12, O), _ws(prob, "T_t", (O, 12), J)).reshape(P, 3, 4)
     Hpp, gp = Tp[:, :, :3], Tp[:, :, 3] * ptf[:, None]
 
     # held points get an identity block and are not eliminated (their step is exactly 0)
@@ -807,13 +823,14 @@ def _solve_step(prob: _Problem, J: torch.Tensor, wr: torch.Tensor, mu: torch.Ten
     # factor for both sides of every product); G = (L^-1 J_pt^T) (W J_c), the small factor first
     Linv = _cholesky_inverse_factor3(torch.where(prob.pt_free[:, None, None], Hd, eye3)) * ptf[:, None, None]
     Hinv = Linv.transpose(1, 2) @ Linv
-    Linv_o = _per_obs(Linv, prob.pt).reshape(3, 3, O)
+    Linv_o = _per_obs(Linv, prob.pt, _ws(prob, "Linv_o", (9, O), J)).view(3, 3, O)
     LJ = torch.mul(Linv_o[:, 0, None], Jp[:, 0])  # (3, 2, O)
     LJ.addcmul_(Linv_o[:, 1, None], Jp[:, 1]).addcmul_(Linv_o[:, 2, None], Jp[:, 2])
-    G = torch.mul(LJ[:, 0, None], WJ[0, None, 5:]).addcmul_(LJ[:, 1, None], WJ[1, None, 5:])
+    G = torch.mul(LJ[:, 0, None], WJ[0, None, 5:], out=_ws(prob, "G", (3, c, O), J))
+    G.addcmul_(LJ[:, 1, None], WJ[1, None, 5:])
     # the point part of the reduced right-hand side, E Hd^-1 g_p = sum_o J_c^T W u_o per image, with
     # u_o = J_pt Hd^-1 g_p (2,) per observation: one more column of the per-image products below
-    h_o = _per_obs((Hinv @ gp[..., None])[..., 0], prob.pt)  # (3, O)
+    h_o = _per_obs((Hinv @ gp[..., None])[..., 0], prob.pt, _ws(prob, "h_o", (3, O), J))  # (3, O)
     u = torch.mul(Jp[:, 0], h_o[0]).addcmul_(Jp[:, 1], h_o[1]).addcmul_(Jp[:, 2], h_o[2])  # (2, O)
     torch.mul(u, wr, out=WJ[:, 4])
 
@@ -850,9 +867,12 @@ def _solve_step(prob: _Problem, J: torch.Tensor, wr: torch.Tensor, mu: torch.Ten
     if dense:  # - sum over each chunk's points of G_a^T G_b for all its image pairs: one GEMM each
         buf, out = prob.dense_buffer, prob.dense_out
         b = buf.shape[1]  # c, or 6 (poses) with one shared camera
-        buf.index_copy_(0, prob.dense_rows, G[:, :b].permute(2, 0, 1).reshape(3 * O, b))
+        Gt = _ws(prob, "G_t", (O, 3, b), J).copy_(G[:, :b].permute(2, 0, 1))  # observation-major rows
+        buf.index_copy_(0, prob.dense_rows, Gt.view(3 * O, b))
         if prob.dense_point_rows is not None:  # the camera's intrinsic terms summed per point
-            Gi = _sum_by(prob.by_point, G[:, 6:].reshape(3 * k, O)).reshape(P, 3, k)
+            Gi = _sum_by(prob.by_point, G[:, 6:].reshape(3 * k, O), _ws(prob, "Gi_t", (O, 3 * k), J)).view(
+                P, 3, k
+            )
             Gi_pad = _zeros(
                 prob.dense_points.shape[0],
                 3,
@@ -883,13 +903,15 @@ def _solve_step(prob: _Problem, J: torch.Tensor, wr: torch.Tensor, mu: torch.Ten
     d_pose = dc[: 6 * N].reshape(N, 6)
     d_intr = dc[6 * N :].reshape(C, k)
     # back-substitution: d_p = Hpp^-1 (b_p - E^T d_c), b_p = -g_p, with E^T d_c = J_pt^T W (J_c d_c)
-    dc_o = _per_obs((dc[prob.vmap] if prob.fold else dc).reshape(N, c), prob.img)  # (c, O)
+    dc_o = _per_obs(
+        (dc[prob.vmap] if prob.fold else dc).reshape(N, c), prob.img, _ws(prob, "dc_o", (c, O), J)
+    )
     Jcd = Jc[:, 0] * dc_o[0]  # (2, O)
     for v in range(1, c):
         Jcd.addcmul_(Jc[:, v], dc_o[v])
     Jcd *= wr
     Etd = torch.mul(Jp[0], Jcd[0]).addcmul_(Jp[1], Jcd[1])  # (3, O)
-    d_pt = (Hinv @ (-gp - _sum_by(prob.by_point, Etd))[..., None])[..., 0]
+    d_pt = (Hinv @ (-gp - _sum_by(prob.by_point, Etd, _ws(prob, "Etd_t", (O, 3), J)))[..., None])[..., 0]
 
     # model decrease of the undamped quadratic, -g^T d - 0.5 d^T H d; the step solves the damped
     # system (H + D) d = -g exactly (Schur complement and back-substitution), so it equals
@@ -967,6 +989,8 @@ def _bundle_adjust(poses, cameras, camera_of_image, points, tracks, config, dtyp
 
     on_host = _select_on_host(device)
     check_every = config.check_every or (1 if on_host else 10)
+    # two Jacobian buffers: the current linearisation and the candidate's (swapped on acceptance)
+    spare = None
     Jr = _project(prob, R, t, params, X, jacobians=True)
     cost, wr = _cost(prob, Jr[:, 3], config)
     initial_cost = cost
@@ -985,7 +1009,7 @@ def _bundle_adjust(poses, cameras, camera_of_image, points, tracks, config, dtyp
         cand = _apply(prob, R, t, params, X, d_pose, d_intr, d_pt)
         # linearise at the candidate at once: an accepted step (most of them) then needs no second
         # projection; on the CPU a rejected one costs only this Jacobian, which is dropped
-        J_new = _project(prob, *cand, jacobians=True)
+        J_new = _project(prob, *cand, jacobians=True, out=spare if on_host else None)
         new_cost, wr_new = _cost(prob, J_new[:, 3], config)
         gain = (cost - new_cost) / model_dec
         accept = ok & (model_dec > 0) & torch.isfinite(new_cost) & (gain > 1e-3) & ~done & ~grad_conv
@@ -1004,7 +1028,9 @@ def _bundle_adjust(poses, cameras, camera_of_image, points, tracks, config, dtyp
         # nothing, choose on the host instead of selecting every entry on the device
         if on_host:
             if bool(accept):
-                Jr, wr = J_new, wr_new
+                Jr, wr, spare = J_new, wr_new, Jr
+            else:
+                spare = J_new
         else:
             Jr, wr = torch.where(accept, J_new, Jr), torch.where(accept, wr_new, wr)
         if (it + 1) % check_every == 0 and bool(done):
