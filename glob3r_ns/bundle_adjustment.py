@@ -491,11 +491,14 @@ class _Problem:
 
 
 def _ws(prob: _Problem, name: str, shape: tuple[int, ...], like: torch.Tensor) -> torch.Tensor:
-    """The problem's persistent buffer ``name`` of this shape (contents undefined)."""
+    """A view of this shape of the problem's persistent buffer ``name`` (contents undefined). Uses
+    of one name must not overlap in time: "gather" and "gather3" hold one per-observation
+    gather at a time, "transposed" one observation-major copy."""
+    size = int(np.prod(shape))
     buf = prob.workspace.get(name)
-    if buf is None or buf.shape != shape:
-        buf = prob.workspace[name] = torch.empty(shape, dtype=like.dtype, device=like.device)
-    return buf
+    if buf is None or buf.numel() < size:
+        buf = prob.workspace[name] = torch.empty(size, dtype=like.dtype, device=like.device)
+    return buf[:size].view(shape)
 
 
 def _distortion_terms(model: CameraModel, params: np.ndarray) -> tuple[bool, bool, bool]:
@@ -674,8 +677,8 @@ def _project(
     tests)."""
     O = prob.pt.shape[0]
     k = len(prob.intr_cols)
-    Xo = _per_obs(X, prob.pt, _ws(prob, "Xo", (3, O), X))  # (3, O)
-    Ro = _per_obs(R, prob.img, _ws(prob, "Ro", (9, O), X)).view(
+    Xo = _per_obs(X, prob.pt, _ws(prob, "gather3", (3, O), X))  # (3, O)
+    Ro = _per_obs(R, prob.img, _ws(prob, "gather", (9, O), X)).view(
         3, 3, O
     )  # R[a, b] of each observation's image
     RX = Ro[:, 0] * Xo[0]
@@ -810,7 +813,7 @@ def _solve_step(prob: _Problem, J: torch.Tensor, wr: torch.Tensor, mu: torch.Ten
     # per observation  J_pt^T W [J_pt, r]  (3, 4, O), summed per point: H_pp and g_p
     T = torch.mul(Jp[0, :, None], WJ[0, None, :4], out=_ws(prob, "T", (3, 4, O), J))
     T.addcmul_(Jp[1, :, None], WJ[1, None, :4])
-    Tp = _sum_by(prob.by_point, T.reshape(12, O), _ws(prob, "T_t", (O, 12), J)).reshape(P, 3, 4)
+    Tp = _sum_by(prob.by_point, T.reshape(12, O), _ws(prob, "transposed", (O, 12), J)).reshape(P, 3, 4)
     Hpp, gp = Tp[:, :, :3], Tp[:, :, 3] * ptf[:, None]
 
     # held points get an identity block and are not eliminated (their step is exactly 0)
@@ -823,14 +826,14 @@ def _solve_step(prob: _Problem, J: torch.Tensor, wr: torch.Tensor, mu: torch.Ten
     # factor for both sides of every product); G = (L^-1 J_pt^T) (W J_c), the small factor first
     Linv = _cholesky_inverse_factor3(torch.where(prob.pt_free[:, None, None], Hd, eye3)) * ptf[:, None, None]
     Hinv = Linv.transpose(1, 2) @ Linv
-    Linv_o = _per_obs(Linv, prob.pt, _ws(prob, "Linv_o", (9, O), J)).view(3, 3, O)
+    Linv_o = _per_obs(Linv, prob.pt, _ws(prob, "gather", (9, O), J)).view(3, 3, O)
     LJ = torch.mul(Linv_o[:, 0, None], Jp[:, 0])  # (3, 2, O)
     LJ.addcmul_(Linv_o[:, 1, None], Jp[:, 1]).addcmul_(Linv_o[:, 2, None], Jp[:, 2])
     G = torch.mul(LJ[:, 0, None], WJ[0, None, 5:], out=_ws(prob, "G", (3, c, O), J))
     G.addcmul_(LJ[:, 1, None], WJ[1, None, 5:])
     # the point part of the reduced right-hand side, E Hd^-1 g_p = sum_o J_c^T W u_o per image, with
     # u_o = J_pt Hd^-1 g_p (2,) per observation: one more column of the per-image products below
-    h_o = _per_obs((Hinv @ gp[..., None])[..., 0], prob.pt, _ws(prob, "h_o", (3, O), J))  # (3, O)
+    h_o = _per_obs((Hinv @ gp[..., None])[..., 0], prob.pt, _ws(prob, "gather3", (3, O), J))  # (3, O)
     u = torch.mul(Jp[:, 0], h_o[0]).addcmul_(Jp[:, 1], h_o[1]).addcmul_(Jp[:, 2], h_o[2])  # (2, O)
     torch.mul(u, wr, out=WJ[:, 4])
 
@@ -867,12 +870,12 @@ def _solve_step(prob: _Problem, J: torch.Tensor, wr: torch.Tensor, mu: torch.Ten
     if dense:  # - sum over each chunk's points of G_a^T G_b for all its image pairs: one GEMM each
         buf, out = prob.dense_buffer, prob.dense_out
         b = buf.shape[1]  # c, or 6 (poses) with one shared camera
-        Gt = _ws(prob, "G_t", (O, 3, b), J).copy_(G[:, :b].permute(2, 0, 1))  # observation-major rows
+        Gt = _ws(prob, "transposed", (O, 3, b), J).copy_(G[:, :b].permute(2, 0, 1))  # observation-major rows
         buf.index_copy_(0, prob.dense_rows, Gt.view(3 * O, b))
         if prob.dense_point_rows is not None:  # the camera's intrinsic terms summed per point
-            Gi = _sum_by(prob.by_point, G[:, 6:].reshape(3 * k, O), _ws(prob, "Gi_t", (O, 3 * k), J)).view(
-                P, 3, k
-            )
+            Gi = _sum_by(
+                prob.by_point, G[:, 6:].reshape(3 * k, O), _ws(prob, "transposed", (O, 3 * k), J)
+            ).view(P, 3, k)
             Gi_pad = _zeros(
                 prob.dense_points.shape[0],
                 3,
@@ -904,14 +907,14 @@ def _solve_step(prob: _Problem, J: torch.Tensor, wr: torch.Tensor, mu: torch.Ten
     d_intr = dc[6 * N :].reshape(C, k)
     # back-substitution: d_p = Hpp^-1 (b_p - E^T d_c), b_p = -g_p, with E^T d_c = J_pt^T W (J_c d_c)
     dc_o = _per_obs(
-        (dc[prob.vmap] if prob.fold else dc).reshape(N, c), prob.img, _ws(prob, "dc_o", (c, O), J)
+        (dc[prob.vmap] if prob.fold else dc).reshape(N, c), prob.img, _ws(prob, "gather", (c, O), J)
     )
     Jcd = Jc[:, 0] * dc_o[0]  # (2, O)
     for v in range(1, c):
         Jcd.addcmul_(Jc[:, v], dc_o[v])
     Jcd *= wr
     Etd = torch.mul(Jp[0], Jcd[0]).addcmul_(Jp[1], Jcd[1])  # (3, O)
-    d_pt = (Hinv @ (-gp - _sum_by(prob.by_point, Etd, _ws(prob, "Etd_t", (O, 3), J)))[..., None])[..., 0]
+    d_pt = (Hinv @ (-gp - _sum_by(prob.by_point, Etd, _ws(prob, "transposed", (O, 3), J)))[..., None])[..., 0]
 
     # model decrease of the undamped quadratic, -g^T d - 0.5 d^T H d; the step solves the damped
     # system (H + D) d = -g exactly (Schur complement and back-substitution), so it equals
