@@ -685,7 +685,7 @@ def _project(
     RX.addcmul_(Ro[:, 1], Xo[1]).addcmul_(Ro[:, 2], Xo[2])
     Xc = RX.add_(_per_obs(t, prob.img)) if not jacobians else RX + _per_obs(t, prob.img)
     z = Xc[2]
-    z = torch.where(z.abs() < 1e-12, torch.full_like(z, 1e-12), z)
+    z = torch.where(z.abs() < 1e-12, 1e-12, z)
     iz = 1.0 / z
     x, y = Xc[0] * iz, Xc[1] * iz
     # one camera: its parameters broadcast as 0-d tensors, no per-observation copy
@@ -715,7 +715,7 @@ def _project(
     if has_k2:
         dr = (4.0 * k2 * r2).add_(2.0 * k1)  # d radial / d r2, times 2
     else:
-        dr = 2.0 * k1 * torch.ones_like(r2) if has_k1 else torch.zeros_like(r2)
+        dr = 2.0 * k1  # a 0-d tensor with one camera (broadcast), else per observation
     dxx, dxy, dyy = torch.addcmul(radial, xx, dr), xy * dr, torch.addcmul(radial, yy, dr)
     if has_p:
         dxx += 2.0 * p1 * y + 6.0 * p2 * x
@@ -739,9 +739,9 @@ def _project(
     a0, a1, a2 = RX.unbind(0)
     for r in range(2):
         j0, j1, j2 = J_cam[r].unbind(0)
-        torch.sub(a1 * j2, a2 * j1, out=J[r, 4])
-        torch.sub(a2 * j0, a0 * j2, out=J[r, 5])
-        torch.sub(a0 * j1, a1 * j0, out=J[r, 6])
+        torch.mul(a1, j2, out=J[r, 4]).addcmul_(a2, j1, value=-1.0)
+        torch.mul(a2, j0, out=J[r, 5]).addcmul_(a0, j2, value=-1.0)
+        torch.mul(a0, j1, out=J[r, 6]).addcmul_(a1, j0, value=-1.0)
     # d pixel / d OpenCV param m (u row, v row); None is an exact zero
     u8 = (
         lambda: xd,
