@@ -224,5 +224,8 @@ def test_culled_cast_equals_brute_force_reference(k1):
         centre = -Ri.T @ ti
         fast_t, fast_rgb = syn._cast(prims, grid, Ri, centre, colour=True, cull=True)
         ref_t, ref_rgb = syn._cast(prims, grid, Ri, centre, colour=True, cull=False)
-        np.testing.assert_array_equal(fast_t, ref_t)
-        np.testing.assert_array_equal(fast_rgb, ref_rgb)
+        # the same ray hits the same surface; the depth may differ in the last bit (a matrix
+        # product over a culled subset of rays can round differently on a multi-threaded BLAS)
+        np.testing.assert_array_equal(np.isfinite(fast_t), np.isfinite(ref_t))
+        np.testing.assert_allclose(fast_t, ref_t, rtol=1e-12, atol=0)
+        np.testing.assert_allclose(fast_rgb, ref_rgb, rtol=0, atol=1e-9)
