@@ -13,10 +13,21 @@ the robust loss of squared norm ``s`` with scale ``a`` (pixels):
 - ``soft_l1``: ``rho(s) = 2 a^2 (sqrt(1 + s / a^2) - 1)``
 - ``cauchy``:  ``rho(s) = a^2 log(1 + s / a^2)``
 
-The robust loss enters the normal equations by iteratively re-weighted least squares: each
-residual and its Jacobian are scaled by ``sqrt(w_o rho'(s))``. This is exactly what Ceres' Triggs
-corrector reduces to for these losses (their ``rho'' <= 0``), so the gradient is exact and the
-Gauss-Newton Hessian is ``J^T diag(w rho') J``.
+The robust loss enters the normal equations through a symmetric 2x2 weight per observation:
+the gradient is exact, ``J^T w rho' r``, and the Gauss-Newton Hessian is ``J^T W J`` with
+
+    W = w (rho' I + 2 beta rho'' r r^T),   beta = robust_curvature for inliers (s < a^2), else 0.
+
+``2 rho'' r r^T`` is the second-order term of the loss (``rho' I + 2 rho'' r r^T`` is the exact
+Hessian of ``rho(||r||^2) / 2`` in residual space). Leaving it out (``robust_curvature = 0``) is
+iteratively re-weighted least squares, exactly what Ceres' Triggs corrector reduces to for these
+losses (``rho'' <= 0``): for ``rho'' < 0`` it overstates the curvature along ``r``, so the last
+iterations converge only linearly. Half of it for inliers (the default) keeps ``W`` positive
+definite for every loss here (along ``r`` its eigenvalue is ``w (rho' + s rho'')``: for Cauchy
+``w / (1 + s / a^2)^2``), where the loss is close to its quadratic model; far out, where it is
+not, the model stays the plain reweighting (taking the term for every residual made the first
+steps fail). On the bench_ba problems it takes 11 instead of 13 iterations at 20 cameras and
+9 instead of 11 at 200, to the same minimum. Huber has ``rho'' = 0`` for inliers: no change.
 
 Parameters: poses are ``cam_from_world`` (``x_cam = R X + t``) with the local update
 ``R <- exp([dw]) R``, ``t <- t + dt``; intrinsics use the OpenCV layout ``[fx, fy, cx, cy, k1, k2,
@@ -32,14 +43,21 @@ intrinsics sum over their images with no folding pass): each image's own block i
 products over its contiguous observations; the point terms of the image-pair blocks are either one
 batched product per bucket of image pairs over the observation pairs that share a point, or one
 GEMM per chunk of points seen in the same few images (whichever ``_plan_dense_chunks`` estimates
-cheaper); per-point sums are sparse 0/1 (CSR) matrix products. The system is solved by Cholesky
-(``torch.linalg.cholesky_ex``, no host sync); points are back-substituted.
+cheaper). With one shared camera a chunk carries that camera's intrinsics once (per-point sums)
+rather than once per image, and since its variables then rise along its columns only the lower
+triangle of its product is formed (Cholesky reads no more). Per-point sums are sparse 0/1 (CSR)
+matrix products. The system is solved by Cholesky (``torch.linalg.cholesky_ex``, no host sync);
+points are back-substituted.
 The Jacobians and residuals of all observations are one fused (2, 4 + c, O) tensor with the
 observations last ("structure of arrays"): every elementwise product then runs over O contiguous
-values, which on the CPU is 5-15x faster than broadcasting over tiny trailing (2, 3) blocks.
-Step acceptance and trust-region updates happen on the device with ``torch.where``; the host reads one flag every
-``check_every`` iterations to stop early, and iterations after convergence are masked no-ops, so
-the result does not depend on ``check_every``.
+values, which on the CPU is 5-15x faster than broadcasting over tiny trailing (2, 3) blocks. The
+largest per-step tensors live in buffers made once per call (``_ws``), and the Jacobian is taken at
+each candidate as its cost is, so an accepted step needs no second projection.
+On the CPU the host reads the acceptance flag every iteration (it costs nothing there); on an
+accelerator, step acceptance and trust-region updates stay on the device with ``torch.where``,
+the host reads one flag every ``check_every`` iterations to stop early, and iterations after
+convergence are masked no-ops, so the result does not depend on ``check_every`` (tested on the
+CPU against the host loop).
 """
 
 from __future__ import annotations
@@ -85,6 +103,10 @@ class BAConfig:
     """Image indices whose poses are held constant (e.g. a trusted reference)."""
     fix_gauge: bool = True
     """Remove the 7-DoF similarity gauge by holding one pose and one translation coordinate constant."""
+    robust_curvature: float = 0.5
+    """Fraction beta of the robust loss's second-order term in the Hessian, for inliers (module
+    docstring): 0 is plain iteratively re-weighted least squares (as Ceres), 1 the full term (still
+    positive definite for inliers); 0.5 converged in the fewest iterations to the same minimum."""
     function_tolerance: float = 1e-6
     """Stop when an accepted step changes the cost by less than this fraction (Ceres' function_tolerance)."""
     parameter_tolerance: float = 1e-8
@@ -172,6 +194,20 @@ def robust_loss(s: torch.Tensor, loss: str, scale: float) -> tuple[torch.Tensor,
     if loss == "cauchy":
         q = 1.0 + s / a2
         return a2 * torch.log(q), 1.0 / q
+    raise ValueError(f"BAConfig.loss must be one of {_LOSSES}, got {loss!r}")
+
+
+def _robust_curvature(s: torch.Tensor, loss: str, scale: float) -> torch.Tensor:
+    """rho''(s) of squared residual norms ``s``, for the losses of ``robust_loss``."""
+    a2 = scale * scale
+    if loss in ("trivial", "huber"):  # Huber: zero for inliers, the only residuals it is used for
+        return torch.zeros_like(s)
+    if loss == "soft_l1":
+        q = torch.sqrt(1.0 + s / a2)
+        return -0.5 / (a2 * q * q * q)
+    if loss == "cauchy":
+        q = 1.0 + s / a2
+        return -1.0 / (a2 * q * q)
     raise ValueError(f"BAConfig.loss must be one of {_LOSSES}, got {loss!r}")
 
 
@@ -778,9 +814,31 @@ def _project(
 
 
 def _cost(prob: _Problem, r: torch.Tensor, config: BAConfig):
-    """Cost of the (2, O) residuals and the (O,) IRLS weights ``w rho'``."""
-    rho, drho = robust_loss(r[0] * r[0] + r[1] * r[1], config.loss, config.loss_scale_px)
-    return 0.5 * (prob.w * rho).sum(), prob.w * drho
+    """Cost of the (2, O) residuals and the (4, O) weights ``[w rho', W00, W01, W11]``: ``w rho'``
+    weighs the residual in the gradient, ``W`` (symmetric 2x2 per observation) the Jacobian in the
+    Hessian (module docstring)."""
+    s = r[0] * r[0] + r[1] * r[1]
+    a = config.loss_scale_px
+    rho, d1 = robust_loss(s, config.loss, a)
+    wd1 = prob.w * d1
+    wt = torch.empty((4,) + s.shape, dtype=s.dtype, device=s.device)
+    wt[0] = wd1
+    if config.robust_curvature > 0 and config.loss in ("soft_l1", "cauchy"):
+        d2 = _robust_curvature(s, config.loss, a)
+        wb = torch.where(s < a * a, (2.0 * config.robust_curvature) * prob.w * d2, 0.0)
+        torch.addcmul(wd1, wb, r[0] * r[0], out=wt[1])
+        torch.mul(wb, r[0] * r[1], out=wt[2])
+        torch.addcmul(wd1, wb, r[1] * r[1], out=wt[3])
+    else:
+        wt[1], wt[2], wt[3] = wd1, 0.0, wd1
+    return 0.5 * (prob.w * rho).sum(), wt
+
+
+def _weigh(W: torch.Tensor, x: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
+    """``W x`` per observation into ``out``: W (3, O) symmetric [W00, W01, W11], x (2, ..., O)."""
+    torch.mul(x[0], W[0], out=out[0]).addcmul_(x[1], W[1])
+    torch.mul(x[0], W[1], out=out[1]).addcmul_(x[1], W[2])
+    return out
 
 
 def _zeros(*shape, like: torch.Tensor) -> torch.Tensor:
@@ -792,10 +850,10 @@ def _take(x: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
     return torch.index_select(x, 0, index.reshape(-1)).reshape(index.shape + x.shape[1:])
 
 
-def _solve_step(prob: _Problem, J: torch.Tensor, wr: torch.Tensor, mu: torch.Tensor):
+def _solve_step(prob: _Problem, J: torch.Tensor, wt: torch.Tensor, mu: torch.Tensor):
     """One damped Gauss-Newton step by the Schur complement over points.
 
-    J: (2, 4 + c, O) from ``_project``; wr: (O,) IRLS weights; ``mu`` the LM damping
+    J: (2, 4 + c, O) from ``_project``; wt: (4, O) weights from ``_cost``; ``mu`` the LM damping
     (1 / trust radius), a 0-d tensor. Returns (d_pose (N, 6), d_intr (C, k), d_pt (P, 3),
     gradient max-norm, model cost decrease, ok flag)."""
     N, C, P, k = prob.N, prob.C, prob.P, prob.A.shape[0]
@@ -804,8 +862,10 @@ def _solve_step(prob: _Problem, J: torch.Tensor, wr: torch.Tensor, mu: torch.Ten
     n = 6 * N + k * C
     # weighted [J_pt (3), r (1), u (1, below), J_c (c)]: u is filled once the points are factored
     WJ = _ws(prob, "WJ", (2, 5 + c, O), J)
-    torch.mul(J[:, :4], wr, out=WJ[:, :4])
-    torch.mul(J[:, 4:], wr, out=WJ[:, 5:])
+    W = wt[1:]
+    _weigh(W, J[:, :3], WJ[:, :3])
+    torch.mul(J[:, 3], wt[0], out=WJ[:, 3])  # the gradient's residual weight, w rho'
+    _weigh(W, J[:, 4:], WJ[:, 5:])
     Jp, Jc = J[:, :3], J[:, 4:]
     ptf = prob.pt_free.to(J.dtype)
     fm = torch.cat([prob.pose_free.reshape(-1), prob.intr_free.reshape(-1)]).to(J.dtype)
@@ -835,7 +895,7 @@ def _solve_step(prob: _Problem, J: torch.Tensor, wr: torch.Tensor, mu: torch.Ten
     # u_o = J_pt Hd^-1 g_p (2,) per observation: one more column of the per-image products below
     h_o = _per_obs((Hinv @ gp[..., None])[..., 0], prob.pt, _ws(prob, "gather3", (3, O), J))  # (3, O)
     u = torch.mul(Jp[:, 0], h_o[0]).addcmul_(Jp[:, 1], h_o[1]).addcmul_(Jp[:, 2], h_o[2])  # (2, O)
-    torch.mul(u, wr, out=WJ[:, 4])
+    _weigh(W, u, WJ[:, 4])
 
     # each image's own block (its observations are contiguous): D1 = J_c^T W [r, u, J_c] (the
     # gradient, E Hd^-1 g_p and the camera Hessian) and, unless the dense chunks hold them,
@@ -912,7 +972,7 @@ def _solve_step(prob: _Problem, J: torch.Tensor, wr: torch.Tensor, mu: torch.Ten
     Jcd = Jc[:, 0] * dc_o[0]  # (2, O)
     for v in range(1, c):
         Jcd.addcmul_(Jc[:, v], dc_o[v])
-    Jcd *= wr
+    Jcd = _weigh(W, Jcd, torch.empty_like(Jcd))
     Etd = torch.mul(Jp[0], Jcd[0]).addcmul_(Jp[1], Jcd[1])  # (3, O)
     d_pt = (Hinv @ (-gp - _sum_by(prob.by_point, Etd, _ws(prob, "transposed", (O, 3), J)))[..., None])[..., 0]
 
@@ -951,6 +1011,8 @@ def bundle_adjust(
     """
     if config.loss not in _LOSSES:
         raise ValueError(f"BAConfig.loss must be one of {_LOSSES}, got {config.loss!r}")
+    if not 0.0 <= config.robust_curvature <= 1.0:
+        raise ValueError(f"BAConfig.robust_curvature must be in [0, 1], got {config.robust_curvature}")
     if points.shape != (tracks.num_points, 3):
         raise ValueError(f"points must be ({tracks.num_points}, 3) to match tracks, got {points.shape}")
     dtype = {"float64": torch.float64, "float32": torch.float32}[config.dtype]
@@ -995,7 +1057,7 @@ def _bundle_adjust(poses, cameras, camera_of_image, points, tracks, config, dtyp
     # two Jacobian buffers: the current linearisation and the candidate's (swapped on acceptance)
     spare = None
     Jr = _project(prob, R, t, params, X, jacobians=True)
-    cost, wr = _cost(prob, Jr[:, 3], config)
+    cost, wt = _cost(prob, Jr[:, 3], config)
     initial_cost = cost
     radius = torch.tensor(config.initial_trust_radius, dtype=dtype, device=device)
     factor = torch.tensor(2.0, dtype=dtype, device=device)
@@ -1004,7 +1066,7 @@ def _bundle_adjust(poses, cameras, camera_of_image, points, tracks, config, dtyp
     iterations = torch.zeros((), dtype=torch.long, device=device)
     ftol, ptol = config.function_tolerance, config.parameter_tolerance
     for it in range(config.max_iterations):
-        d_pose, d_intr, d_pt, gmax, model_dec, ok = _solve_step(prob, Jr, wr, 1.0 / radius)
+        d_pose, d_intr, d_pt, gmax, model_dec, ok = _solve_step(prob, Jr, wt, 1.0 / radius)
         grad_conv = gmax <= config.gradient_tolerance
         x_norm = torch.sqrt((t * t).sum() + (params * params).sum() + (X * X).sum() + 3.0 * prob.N)
         d_norm = torch.sqrt((d_pose * d_pose).sum() + (d_intr * d_intr).sum() + (d_pt * d_pt).sum())
@@ -1013,7 +1075,7 @@ def _bundle_adjust(poses, cameras, camera_of_image, points, tracks, config, dtyp
         # linearise at the candidate at once: an accepted step (most of them) then needs no second
         # projection; on the CPU a rejected one costs only this Jacobian, which is dropped
         J_new = _project(prob, *cand, jacobians=True, out=spare if on_host else None)
-        new_cost, wr_new = _cost(prob, J_new[:, 3], config)
+        new_cost, wt_new = _cost(prob, J_new[:, 3], config)
         gain = (cost - new_cost) / model_dec
         accept = ok & (model_dec > 0) & torch.isfinite(new_cost) & (gain > 1e-3) & ~done & ~grad_conv
         # trust-region update (Ceres / Nielsen)
@@ -1031,11 +1093,11 @@ def _bundle_adjust(poses, cameras, camera_of_image, points, tracks, config, dtyp
         # nothing, choose on the host instead of selecting every entry on the device
         if on_host:
             if bool(accept):
-                Jr, wr, spare = J_new, wr_new, Jr
+                Jr, wt, spare = J_new, wt_new, Jr
             else:
                 spare = J_new
         else:
-            Jr, wr = torch.where(accept, J_new, Jr), torch.where(accept, wr_new, wr)
+            Jr, wt = torch.where(accept, J_new, Jr), torch.where(accept, wt_new, wt)
         if (it + 1) % check_every == 0 and bool(done):
             break
 

@@ -291,9 +291,10 @@ def test_schur_step_matches_dense_normal_equations(model, assembly, num_cameras,
     Jr = _project(prob, *args, jacobians=True)  # (2, [point 3, residual, pose 6, intrinsics k], O)
     k = prob.A.shape[0]
     np.testing.assert_allclose(Jr[:, 3].numpy(), _project(prob, *args, jacobians=False).numpy(), atol=1e-12)
-    _, wr = _cost(prob, Jr[:, 3], cfg)
+    _, wt = _cost(prob, Jr[:, 3], cfg)
+    assert wt[2].abs().max() > 0  # the robust curvature couples u and v rows for some inliers
     mu = torch.tensor(1e-3, dtype=dt)
-    d_pose, d_intr, d_pt, gmax, model_dec, ok = _solve_step(prob, Jr, wr, mu)
+    d_pose, d_intr, d_pt, gmax, model_dec, ok = _solve_step(prob, Jr, wt, mu)
     Jo = Jr.permute(2, 0, 1)  # (O, 2, 4 + c) for the reference below
     r, J_pt, J_pose, J_intr = Jo[:, :, 3], Jo[:, :, :3], Jo[:, :, 4:10], Jo[:, :, 10 : 10 + k]
     assert bool(ok)
@@ -310,10 +311,11 @@ def test_schur_step_matches_dense_normal_equations(model, assembly, num_cameras,
         Jd[o, :, 6 * N + prob.cam * k + j] = J_intr[:, :, j]
     for j in range(3):
         Jd[o, :, 6 * N + k * C + prob.pt * 3 + j] = J_pt[:, :, j]
+    # per observation: gradient weight w rho' on the residual, symmetric 2x2 W on the Jacobian
+    Wo = torch.stack([wt[1], wt[2], wt[2], wt[3]], -1).reshape(O, 2, 2)
+    H = torch.einsum("oan,oab,obm->nm", Jd, Wo, Jd)
+    b = -torch.einsum("oan,oa->n", Jd, wt[0][:, None] * r)
     Jd = Jd.reshape(2 * O, n)
-    w = wr.repeat_interleave(2)
-    H = Jd.T @ (w[:, None] * Jd)
-    b = -Jd.T @ (w * r.reshape(-1))
     H = H + torch.diag(mu * torch.diagonal(H).clamp(1e-6, 1e32))
     free = torch.cat(
         [prob.pose_free.reshape(-1), prob.intr_free.reshape(-1), prob.pt_free.repeat_interleave(3)]
@@ -324,7 +326,7 @@ def test_schur_step_matches_dense_normal_equations(model, assembly, num_cameras,
     np.testing.assert_allclose(ours.numpy(), delta.numpy(), rtol=1e-6, atol=1e-9 * delta.abs().max().item())
     assert ours[~free].abs().max() == 0  # gauge-held entries do not move
     np.testing.assert_allclose(gmax.item(), b[free].abs().max().item(), rtol=1e-10)
-    Hu = Jd.T @ (w[:, None] * Jd)
+    Hu = torch.einsum("oan,oab,obm->nm", Jd.reshape(O, 2, n), Wo, Jd.reshape(O, 2, n))
     np.testing.assert_allclose(model_dec.item(), (b @ delta - 0.5 * delta @ Hu @ delta).item(), rtol=1e-8)
 
 
@@ -380,6 +382,57 @@ def test_robust_loss_handles_outliers(scene):
     err = np.linalg.norm(robust.residuals, axis=1)
     # outliers stand out (a few on two-view points are partly absorbed)
     assert np.median(err[~bad]) < 1.0 and np.mean(err[bad] > 5.0) > 0.9
+
+
+@pytest.mark.parametrize("loss", ["trivial", "huber", "soft_l1", "cauchy"])
+@pytest.mark.parametrize("beta", [0.0, 0.5, 1.0])
+def test_robust_curvature_weights(loss, beta):
+    # W = w (rho' I + 2 beta rho'' r r^T) for inliers, w rho' I otherwise: positive definite for
+    # every residual, plain reweighting at beta = 0 (and for trivial / Huber), the gradient weight
+    # always w rho'
+    r = torch.tensor(
+        [[0.0, 0.3, -0.9, 1.4, 5.0, -30.0], [0.0, -0.6, 0.2, 0.5, 2.0, 40.0]], dtype=torch.float64
+    )
+    w = torch.tensor([1.0, 0.5, 1.0, 2.0, 1.0, 1.0], dtype=torch.float64)
+    cfg = BAConfig(loss=loss, loss_scale_px=1.0, robust_curvature=beta)
+    _, wt = _cost(type("P", (), {"w": w})(), r, cfg)
+    s = (r * r).sum(0)
+    _, d1 = robust_loss(s, loss, 1.0)
+    np.testing.assert_allclose(wt[0].numpy(), (w * d1).numpy(), rtol=1e-14)
+    W = torch.stack([wt[1], wt[2], wt[2], wt[3]], -1).reshape(-1, 2, 2)
+    assert torch.linalg.eigvalsh(W).min() > 0
+    iso = (W - (w * d1)[:, None, None] * torch.eye(2, dtype=torch.float64)).abs().amax((1, 2))
+    if beta == 0 or loss in ("trivial", "huber"):
+        assert iso.max() == 0
+    else:
+        assert (iso[(s > 0) & (s < 1)] > 0).all() and (iso[s >= 1] == 0).all()
+        # along r, the inliers' curvature is w (rho' + 2 beta s rho''): the second derivative of
+        # the robust cost along the residual, times beta
+        o = 1  # an inlier (s = 0.45)
+        rr = r[:, o] / r[:, o].norm()
+        h = 1e-4
+        f = lambda t: robust_loss(((r[:, o] * (1 + t)) ** 2).sum(), loss, 1.0)[0]
+        exact = (f(h) - 2 * f(0.0) + f(-h)) / (h * h) / (2 * s[o])  # d^2/dl^2 of rho(|r + l r^|^2) / 2
+        along = (rr @ W[o] @ rr) / w[o]
+        np.testing.assert_allclose(
+            along.item(), d1[o].item() + beta * (exact.item() - d1[o].item()), rtol=1e-5
+        )
+
+
+def test_robust_curvature_reaches_the_same_minimum_in_fewer_iterations():
+    sc = make_scene(20, 30, views_per_point=6, noise_px=0.5, k1=-0.05, seed=11)
+    poses, cameras, X = perturb(sc, seed=12)
+    runs = {
+        beta: bundle_adjust(poses, cameras, sc.camera_of_image, X, sc.tracks, BAConfig(robust_curvature=beta))
+        for beta in (0.0, 0.5)
+    }
+    plain, curved = runs[0.0], runs[0.5]
+    assert plain.converged and curved.converged
+    assert abs(curved.final_cost / plain.final_cost - 1) < 1e-5
+    assert curved.iterations < plain.iterations
+    np.testing.assert_allclose(curved.points, plain.points, atol=1e-3 * sc.extent)
+    with pytest.raises(ValueError, match="robust_curvature"):
+        bundle_adjust(poses, cameras, sc.camera_of_image, X, sc.tracks, BAConfig(robust_curvature=1.5))
 
 
 def test_gauge_fixing_keeps_reference_camera(scene):
