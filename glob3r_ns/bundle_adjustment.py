@@ -817,21 +817,21 @@ def _cost(prob: _Problem, r: torch.Tensor, config: BAConfig):
     """Cost of the (2, O) residuals and the (4, O) weights ``[w rho', W00, W01, W11]``: ``w rho'``
     weighs the residual in the gradient, ``W`` (symmetric 2x2 per observation) the Jacobian in the
     Hessian (module docstring)."""
-    s = r[0] * r[0] + r[1] * r[1]
+    r00, r11 = r[0] * r[0], r[1] * r[1]
+    s = r00 + r11
     a = config.loss_scale_px
     rho, d1 = robust_loss(s, config.loss, a)
-    wd1 = prob.w * d1
     wt = torch.empty((4,) + s.shape, dtype=s.dtype, device=s.device)
-    wt[0] = wd1
+    wd1 = torch.mul(prob.w, d1, out=wt[0])
     if config.robust_curvature > 0 and config.loss in ("soft_l1", "cauchy"):
         d2 = _robust_curvature(s, config.loss, a)
-        wb = torch.where(s < a * a, (2.0 * config.robust_curvature) * prob.w * d2, 0.0)
-        torch.addcmul(wd1, wb, r[0] * r[0], out=wt[1])
-        torch.mul(wb, r[0] * r[1], out=wt[2])
-        torch.addcmul(wd1, wb, r[1] * r[1], out=wt[3])
+        wb = torch.where(s < a * a, d2.mul_(prob.w).mul_(2.0 * config.robust_curvature), 0.0)
+        torch.addcmul(wd1, wb, r00, out=wt[1])
+        torch.mul(wb, r[0], out=wt[2]).mul_(r[1])
+        torch.addcmul(wd1, wb, r11, out=wt[3])
     else:
         wt[1], wt[2], wt[3] = wd1, 0.0, wd1
-    return 0.5 * (prob.w * rho).sum(), wt
+    return 0.5 * torch.dot(prob.w, rho), wt
 
 
 def _weigh(W: torch.Tensor, x: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
@@ -1083,7 +1083,6 @@ def _bundle_adjust(poses, cameras, camera_of_image, points, tracks, config, dtyp
         radius = torch.where(accept, torch.clamp(grown, max=1e16), torch.where(done, radius, radius / factor))
         factor = torch.where(accept, torch.full_like(factor, 2.0), torch.where(done, factor, factor * 2.0))
         func_conv = accept & ((cost - new_cost).abs() <= ftol * cost)
-        R, t, params, X = (torch.where(accept, n, o) for n, o in zip(cand, (R, t, params, X)))
         cost = torch.where(accept, new_cost, cost)
         iterations = iterations + (~done).long()
         newly = grad_conv | step_conv | func_conv | (radius < 1e-32)
@@ -1093,15 +1092,17 @@ def _bundle_adjust(poses, cameras, camera_of_image, points, tracks, config, dtyp
         # nothing, choose on the host instead of selecting every entry on the device
         if on_host:
             if bool(accept):
+                R, t, params, X = cand
                 Jr, wt, spare = J_new, wt_new, Jr
             else:
                 spare = J_new
         else:
+            R, t, params, X = (torch.where(accept, n, o) for n, o in zip(cand, (R, t, params, X)))
             Jr, wt = torch.where(accept, J_new, Jr), torch.where(accept, wt_new, wt)
         if (it + 1) % check_every == 0 and bool(done):
             break
 
-    r = _project(prob, R, t, params, X, jacobians=False)
+    r = Jr[:, 3]  # the residuals at the final state (Jr is always its linearisation)
     residuals[obs] = r.T.double().cpu().numpy()
     R_out, t_out = np.array(poses.R, np.float64), np.array(poses.t, np.float64)
     R_out[images], t_out[images] = R.double().cpu().numpy(), t.double().cpu().numpy()
