@@ -16,7 +16,8 @@ the robust loss of squared norm ``s`` with scale ``a`` (pixels):
 The robust loss enters the normal equations through a symmetric 2x2 weight per observation:
 the gradient is exact, ``J^T w rho' r``, and the Gauss-Newton Hessian is ``J^T W J`` with
 
-    W = w (rho' I + 2 beta rho'' r r^T),   beta = robust_curvature for inliers (s < a^2), else 0.
+    W = w (rho' I + 2 beta rho'' r r^T),   beta = robust_curvature for inliers (s < a^2), else 0
+                                           (min(robust_curvature, 1/2) once near the minimum).
 
 ``2 rho'' r r^T`` is the second-order term of the loss (``rho' I + 2 rho'' r r^T`` is the exact
 Hessian of ``rho(||r||^2) / 2`` in residual space). Leaving it out (``robust_curvature = 0``) is
@@ -24,10 +25,13 @@ iteratively re-weighted least squares, exactly what Ceres' Triggs corrector redu
 losses (``rho'' <= 0``): for ``rho'' < 0`` it overstates the curvature along ``r``, so the last
 iterations converge only linearly. Half of it for inliers (the default) keeps ``W`` positive
 definite for every loss here (along ``r`` its eigenvalue is ``w (rho' + s rho'')``: for Cauchy
-``w / (1 + s / a^2)^2``), where the loss is close to its quadratic model; far out, where it is
-not, the model stays the plain reweighting (taking the term for every residual made the first
-steps fail). On the bench_ba problems it takes 11 instead of 13 iterations at 20 cameras and
-9 instead of 11 at 200, to the same minimum. Huber has ``rho'' = 0`` for inliers: no change.
+``w / (1 + s / a^2)^2``), where the loss is close to its quadratic model. Outliers keep the plain
+reweighting until the solve is near its minimum (an accepted step changed the cost by less than
+1 %): taking the term for every residual from the start made the first steps fail, while near the
+minimum the local model is good for them too (half of the term keeps W positive definite for any
+s). On the bench_ba problems this takes 10 instead of 13 iterations at 20 cameras and 9 instead of
+11 at 200, to the same minimum or a lower cost. Huber has ``rho'' = 0`` for inliers and uses
+plain reweighting throughout.
 
 Parameters: poses are ``cam_from_world`` (``x_cam = R X + t``) with the local update
 ``R <- exp([dw]) R``, ``t <- t + dt``; intrinsics use the OpenCV layout ``[fx, fy, cx, cy, k1, k2,
@@ -195,6 +199,9 @@ def robust_loss(s: torch.Tensor, loss: str, scale: float) -> tuple[torch.Tensor,
         q = 1.0 + s / a2
         return a2 * torch.log(q), 1.0 / q
     raise ValueError(f"BAConfig.loss must be one of {_LOSSES}, got {loss!r}")
+
+
+_NEAR = 1e-2  # relative cost decrease of an accepted step below which the solve is near its minimum
 
 
 def _robust_curvature(s: torch.Tensor, loss: str, scale: float) -> torch.Tensor:
@@ -813,10 +820,11 @@ def _project(
     return J
 
 
-def _cost(prob: _Problem, r: torch.Tensor, config: BAConfig):
+def _cost(prob: _Problem, r: torch.Tensor, config: BAConfig, near: torch.Tensor | bool = False):
     """Cost of the (2, O) residuals and the (4, O) weights ``[w rho', W00, W01, W11]``: ``w rho'``
     weighs the residual in the gradient, ``W`` (symmetric 2x2 per observation) the Jacobian in the
-    Hessian (module docstring)."""
+    Hessian (module docstring). ``near`` (a 0-d bool tensor or bool): the solve is near its minimum,
+    so the outliers get the curvature term too (at most half of it)."""
     r00, r11 = r[0] * r[0], r[1] * r[1]
     s = r00 + r11
     a = config.loss_scale_px
@@ -824,8 +832,10 @@ def _cost(prob: _Problem, r: torch.Tensor, config: BAConfig):
     wt = torch.empty((4,) + s.shape, dtype=s.dtype, device=s.device)
     wd1 = torch.mul(prob.w, d1, out=wt[0])
     if config.robust_curvature > 0 and config.loss in ("soft_l1", "cauchy"):
-        d2 = _robust_curvature(s, config.loss, a)
-        wb = torch.where(s < a * a, d2.mul_(prob.w).mul_(2.0 * config.robust_curvature), 0.0)
+        d2 = _robust_curvature(s, config.loss, a).mul_(prob.w)
+        beta = config.robust_curvature
+        outer = torch.where(torch.as_tensor(near, device=s.device), 2.0 * min(beta, 0.5), 0.0)
+        wb = d2.mul_(torch.where(s < a * a, 2.0 * beta, outer))
         torch.addcmul(wd1, wb, r00, out=wt[1])
         torch.mul(wb, r[0], out=wt[2]).mul_(r[1])
         torch.addcmul(wd1, wb, r11, out=wt[3])
@@ -1065,6 +1075,7 @@ def _bundle_adjust(poses, cameras, camera_of_image, points, tracks, config, dtyp
     converged = torch.zeros((), dtype=torch.bool, device=device)
     iterations = torch.zeros((), dtype=torch.long, device=device)
     ftol, ptol = config.function_tolerance, config.parameter_tolerance
+    near = torch.zeros((), dtype=torch.bool, device=device)  # an accepted step changed the cost < 1 %
     for it in range(config.max_iterations):
         d_pose, d_intr, d_pt, gmax, model_dec, ok = _solve_step(prob, Jr, wt, 1.0 / radius)
         grad_conv = gmax <= config.gradient_tolerance
@@ -1075,7 +1086,7 @@ def _bundle_adjust(poses, cameras, camera_of_image, points, tracks, config, dtyp
         # linearise at the candidate at once: an accepted step (most of them) then needs no second
         # projection; on the CPU a rejected one costs only this Jacobian, which is dropped
         J_new = _project(prob, *cand, jacobians=True, out=spare if on_host else None)
-        new_cost, wt_new = _cost(prob, J_new[:, 3], config)
+        new_cost, wt_new = _cost(prob, J_new[:, 3], config, near)
         gain = (cost - new_cost) / model_dec
         accept = ok & (model_dec > 0) & torch.isfinite(new_cost) & (gain > 1e-3) & ~done & ~grad_conv
         # trust-region update (Ceres / Nielsen)
@@ -1083,6 +1094,7 @@ def _bundle_adjust(poses, cameras, camera_of_image, points, tracks, config, dtyp
         radius = torch.where(accept, torch.clamp(grown, max=1e16), torch.where(done, radius, radius / factor))
         factor = torch.where(accept, torch.full_like(factor, 2.0), torch.where(done, factor, factor * 2.0))
         func_conv = accept & ((cost - new_cost).abs() <= ftol * cost)
+        near = near | (accept & (cost - new_cost < _NEAR * cost))
         cost = torch.where(accept, new_cost, cost)
         iterations = iterations + (~done).long()
         newly = grad_conv | step_conv | func_conv | (radius < 1e-32)

@@ -417,6 +417,13 @@ def test_robust_curvature_weights(loss, beta):
         np.testing.assert_allclose(
             along.item(), d1[o].item() + beta * (exact.item() - d1[o].item()), rtol=1e-5
         )
+    # near the minimum the outliers get the term too, at most half of it: still positive definite
+    _, wt_near = _cost(type("P", (), {"w": w})(), r, cfg, near=True)
+    W_near = torch.stack([wt_near[1], wt_near[2], wt_near[2], wt_near[3]], -1).reshape(-1, 2, 2)
+    assert torch.linalg.eigvalsh(W_near).min() > 0
+    np.testing.assert_array_equal(W_near[s < 1].numpy(), W[s < 1].numpy())
+    iso_near = (W_near - (w * d1)[:, None, None] * torch.eye(2, dtype=torch.float64)).abs().amax((1, 2))
+    assert (iso_near[s >= 1] > 0).all() == (beta > 0 and loss in ("soft_l1", "cauchy"))
 
 
 def test_robust_curvature_reaches_the_same_minimum_in_fewer_iterations():
@@ -428,7 +435,7 @@ def test_robust_curvature_reaches_the_same_minimum_in_fewer_iterations():
     }
     plain, curved = runs[0.0], runs[0.5]
     assert plain.converged and curved.converged
-    assert abs(curved.final_cost / plain.final_cost - 1) < 1e-5
+    assert curved.final_cost < plain.final_cost * (1 + 1e-6)  # the same minimum, or lower
     assert curved.iterations < plain.iterations
     np.testing.assert_allclose(curved.points, plain.points, atol=1e-3 * sc.extent)
     with pytest.raises(ValueError, match="robust_curvature"):
