@@ -533,6 +533,20 @@ class _Problem:
     workspace: dict = field(default_factory=dict)
 
 
+# The buffers of the last adjustment of each (device, dtype), kept for the next one when they are
+# small: repeated adjustments (the rounds of ``refinement.refine``) then reuse memory that is
+# already mapped instead of faulting fresh pages in (a few ms per call at 10 000 observations).
+_workspace_cache: dict = {}
+_WORKSPACE_KEEP_BYTES = 64 << 20
+
+
+def _keep_workspace(prob: _Problem, device: torch.device, dtype: torch.dtype) -> None:
+    size = sum(t.numel() * t.element_size() for t in prob.workspace.values())
+    if size <= _WORKSPACE_KEEP_BYTES:
+        _workspace_cache[(device, dtype)] = prob.workspace
+    prob.workspace = {}
+
+
 def _ws(prob: _Problem, name: str, shape: tuple[int, ...], like: torch.Tensor) -> torch.Tensor:
     """A view of this shape of the problem's persistent buffer ``name`` (contents undefined). Uses
     of one name must not overlap in time: "gather" and "gather3" hold one per-observation
@@ -666,7 +680,9 @@ def _build_problem(
         img_counts=np.bincount(img, minlength=N).tolist(),
         terms=_distortion_terms(cameras.model, cameras.params[cams]),
         pp_buckets=[tuple(T(x) for x in bucket) for bucket in pp_buckets],
+        workspace=_workspace_cache.pop((device, dtype), {}),
     )
+    like = prob.uv
     if chunk_of_point is not None:
         rows, point_rows, used, num_rows, chunks, targets = _dense_chunks(
             img, pt, chunk_of_point, vmap, n, shared_k
@@ -674,9 +690,9 @@ def _build_problem(
         prob.dense_rows = T(rows)
         if shared_k:
             prob.dense_point_rows, prob.dense_points = T(point_rows), T(used)
-        prob.dense_buffer = torch.zeros(num_rows, 6 if shared_k else c, dtype=dtype, device=device)
+        prob.dense_buffer = _ws(prob, "dense", (num_rows, 6 if shared_k else c), like).zero_()
         prob.dense_chunks = chunks
-        prob.dense_out = torch.empty(targets.shape[0], dtype=dtype, device=device)  # overwritten
+        prob.dense_out = _ws(prob, "dense_out", (targets.shape[0],), like)  # overwritten
         prob.dense_targets = T(targets)
         # the operands and outputs of every product are views of these two persistent buffers:
         # made once here, so each step's products are one call each
@@ -1065,8 +1081,9 @@ def _bundle_adjust(poses, cameras, camera_of_image, points, tracks, config, dtyp
     on_host = _select_on_host(device)
     check_every = config.check_every or (1 if on_host else 10)
     # two Jacobian buffers: the current linearisation and the candidate's (swapped on acceptance)
-    spare = None
-    Jr = _project(prob, R, t, params, X, jacobians=True)
+    J_shape = (2, 10 + prob.A.shape[0], obs.shape[0])
+    spare = _ws(prob, "J1", J_shape, X)
+    Jr = _project(prob, R, t, params, X, jacobians=True, out=_ws(prob, "J0", J_shape, X))
     cost, wt = _cost(prob, Jr[:, 3], config)
     initial_cost = cost
     radius = torch.tensor(config.initial_trust_radius, dtype=dtype, device=device)
@@ -1115,7 +1132,8 @@ def _bundle_adjust(poses, cameras, camera_of_image, points, tracks, config, dtyp
             break
 
     r = Jr[:, 3]  # the residuals at the final state (Jr is always its linearisation)
-    residuals[obs] = r.T.double().cpu().numpy()
+    residuals[obs] = r.T.double().cpu().numpy()  # copied out: the buffers are kept for the next call
+    _keep_workspace(prob, device, dtype)
     R_out, t_out = np.array(poses.R, np.float64), np.array(poses.t, np.float64)
     R_out[images], t_out[images] = R.double().cpu().numpy(), t.double().cpu().numpy()
     cam_params = np.array(cameras.params, np.float64)

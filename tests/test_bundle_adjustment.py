@@ -442,6 +442,25 @@ def test_robust_curvature_reaches_the_same_minimum_in_fewer_iterations():
         bundle_adjust(poses, cameras, sc.camera_of_image, X, sc.tracks, BAConfig(robust_curvature=1.5))
 
 
+def test_buffers_kept_between_calls_do_not_change_results(scene):
+    # the per-step buffers of one call are reused by the next (of any size): same results, bit
+    # for bit, and nothing returned shares their memory
+    poses, cameras, X = perturb(scene, seed=13)
+    first = bundle_adjust(poses, cameras, scene.camera_of_image, X, scene.tracks, BAConfig())
+    kept = dict(ba_module._workspace_cache)
+    assert kept, "the buffers of a small adjustment are kept"
+    other = make_scene(9, 25, views_per_point=5, k1=-0.05, seed=14)
+    p2, c2, X2 = perturb(other, seed=15)
+    bundle_adjust(p2, c2, other.camera_of_image, X2, other.tracks, BAConfig())
+    again = bundle_adjust(poses, cameras, scene.camera_of_image, X, scene.tracks, BAConfig())
+    np.testing.assert_array_equal(again.points, first.points)
+    np.testing.assert_array_equal(again.residuals, first.residuals)
+    assert again.final_cost == first.final_cost and again.iterations == first.iterations
+    saved = first.residuals.copy()
+    bundle_adjust(p2, c2, other.camera_of_image, X2, other.tracks, BAConfig())
+    np.testing.assert_array_equal(first.residuals, saved)
+
+
 def test_gauge_fixing_keeps_reference_camera(scene):
     poses, cameras, X = perturb(scene, seed=7)
     res = bundle_adjust(poses, cameras, scene.camera_of_image, X, scene.tracks, BAConfig())
