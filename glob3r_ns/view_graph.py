@@ -66,6 +66,31 @@ def _oriented(m: PairMatches) -> tuple[int, int, np.ndarray, np.ndarray]:
     return m.j, m.i, R.T.copy(), -R.T @ t
 
 
+def _adjacency(keys: list[tuple[int, int]]) -> dict[int, set[int]]:
+    """Neighbours of every image over the edges ``keys``."""
+    adj: dict[int, set[int]] = {}
+    for a, b in keys:
+        adj.setdefault(a, set()).add(b)
+        adj.setdefault(b, set()).add(a)
+    return adj
+
+
+def _disconnects(adj: dict[int, set[int]], removed: set[tuple[int, int]], edge: tuple[int, int]) -> bool:
+    """Whether removing ``edge`` (besides the ``removed`` ones) disconnects its two images."""
+    a, b = edge
+    seen, stack = {a}, [a]
+    while stack:
+        x = stack.pop()
+        for y in adj[x]:
+            k = (min(x, y), max(x, y))
+            if y not in seen and k not in removed and k != edge:
+                if y == b:
+                    return False
+                seen.add(y)
+                stack.append(y)
+    return True
+
+
 def _angle_deg(R: np.ndarray) -> np.ndarray:
     """Rotation angles in degrees of (..., 3, 3) rotation matrices (from the trace)."""
     c = (np.trace(R, axis1=-2, axis2=-1) - 1.0) / 2.0
@@ -93,10 +118,7 @@ def rotation_cycle_filter(
     """
     keys = sorted(rotations)
     index = {k: e for e, k in enumerate(keys)}
-    adj: dict[int, set[int]] = {}
-    for a, b in keys:
-        adj.setdefault(a, set()).add(b)
-        adj.setdefault(b, set()).add(a)
+    adj = _adjacency(keys)
     tri = [(index[(a, b)], index[(b, c)], index[(a, c)]) for a, b in keys for c in adj[a] & adj[b] if c > b]
     if not tri:
         return set()
@@ -107,24 +129,6 @@ def rotation_cycle_filter(
     dropped: set[tuple[int, int]] = set()
     protected = np.zeros(len(keys), dtype=bool)
 
-    def splits(e: int) -> bool:
-        """Whether removing edge e (besides the dropped ones) disconnects its two images."""
-        a, b = keys[e]
-        seen, stack = {a}, [a]
-        while stack:
-            x = stack.pop()
-            for y in adj[x]:
-                if (
-                    y not in seen
-                    and (min(x, y), max(x, y)) not in dropped
-                    and (min(x, y), max(x, y)) != keys[e]
-                ):
-                    if y == b:
-                        return False
-                    seen.add(y)
-                    stack.append(y)
-        return True
-
     for _ in range(2 * len(keys)):
         n = np.bincount(t[alive_tri].ravel(), minlength=len(keys)).astype(np.float64)
         nb = np.bincount(t[alive_tri & bad].ravel(), minlength=len(keys)).astype(np.float64)
@@ -132,7 +136,7 @@ def rotation_cycle_filter(
         if not np.any(frac > max_bad_fraction):
             break
         worst = int(np.lexsort((-nb, -frac))[0])
-        if keep_connected and splits(worst):
+        if keep_connected and _disconnects(adj, dropped, keys[worst]):
             protected[worst] = True
             continue
         dropped.add(keys[worst])
@@ -143,7 +147,7 @@ def rotation_cycle_filter(
     nb_all = np.bincount(t[bad].ravel(), minlength=len(keys))
     n_alive = np.bincount(t[alive_tri].ravel(), minlength=len(keys))
     for e in np.flatnonzero((n_all > 0) & (n_alive == 0) & (nb_all > max_bad_fraction * n_all)):
-        if not (keep_connected and splits(int(e))):
+        if not (keep_connected and _disconnects(adj, dropped, keys[int(e)])):
             dropped.add(keys[int(e)])
     return dropped
 
@@ -187,10 +191,7 @@ def closure_check(
     keys = sorted(rotations)
     if not keys:
         return set(), {}
-    adj: dict[int, set[int]] = {}
-    for a, b in keys:
-        adj.setdefault(a, set()).add(b)
-        adj.setdefault(b, set()).add(a)
+    adj = _adjacency(keys)
     # pairs closer than this are squarely in the range where this graph's pairs match
     reference = float(np.median([_axis_angle_deg(np.asarray(rotations[k])) for k in keys]))
     tested: dict[tuple[int, int], np.ndarray | None] = {}
@@ -234,28 +235,13 @@ def closure_check(
                     support[key] = obs
         return miss, support
 
-    def splits(e: tuple[int, int]) -> bool:
-        """Whether removing edge e (besides the dropped ones) disconnects its two images."""
-        a, b = e
-        seen, stack = {a}, [a]
-        while stack:
-            x = stack.pop()
-            for y in adj[x]:
-                k = (min(x, y), max(x, y))
-                if y not in seen and k not in dropped and k != e:
-                    if y == b:
-                        return False
-                    seen.add(y)
-                    stack.append(y)
-        return True
-
     while True:
         results = {e: test(*e) for e in keys if e not in dropped and e not in protected}
         bad = [e for e, (miss, support) in results.items() if miss >= min_misses and not support]
         if not bad:
             break
         worst = min(bad, key=lambda e: (-results[e][0], e))
-        if keep_connected and splits(worst):
+        if keep_connected and _disconnects(adj, dropped, worst):
             protected.add(worst)
             continue
         logger.debug("closure check: drop %s (%d misses)", worst, results[worst][0])
