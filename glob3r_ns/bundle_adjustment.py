@@ -204,18 +204,16 @@ def robust_loss(s: torch.Tensor, loss: str, scale: float) -> tuple[torch.Tensor,
 _NEAR = 1e-2  # relative cost decrease of an accepted step below which the solve is near its minimum
 
 
-def _robust_curvature(s: torch.Tensor, loss: str, scale: float) -> torch.Tensor:
-    """rho''(s) of squared residual norms ``s``, for the losses of ``robust_loss``."""
+def _robust_curvature(d1: torch.Tensor, loss: str, scale: float) -> torch.Tensor:
+    """rho''(s) from rho'(s) (``robust_loss``) for the losses with a curvature term: Cauchy
+    ``rho' = 1 / q``, ``rho'' = -rho'^2 / a^2``; soft L1 ``rho' = q^-1/2``, ``rho'' = -rho'^3 / (2 a^2)``
+    (``q = 1 + s / a^2``)."""
     a2 = scale * scale
-    if loss in ("trivial", "huber"):  # Huber: zero for inliers, the only residuals it is used for
-        return torch.zeros_like(s)
     if loss == "soft_l1":
-        q = torch.sqrt(1.0 + s / a2)
-        return -0.5 / (a2 * q * q * q)
+        return d1 * d1 * d1 * (-0.5 / a2)
     if loss == "cauchy":
-        q = 1.0 + s / a2
-        return -1.0 / (a2 * q * q)
-    raise ValueError(f"BAConfig.loss must be one of {_LOSSES}, got {loss!r}")
+        return d1 * d1 * (-1.0 / a2)
+    raise ValueError(f"no curvature term for loss {loss!r}")
 
 
 def _skew(a: torch.Tensor) -> torch.Tensor:
@@ -332,12 +330,12 @@ def _plan_dense_chunks(img: np.ndarray, pt: np.ndarray, N: int, c: int, extra: i
 
     img, pt: (O,) image and point of each observation, sorted by image. A chunk's dense matrix has
     3 rows per point and ``c`` columns per image that its points are seen in (plus ``extra``
-    columns shared by every chunk, see ``_dense_chunks``), and costs ``2 ((w c + extra)^2 3 K``
-    flops, so chunks should hold points seen in the same few images: points are
-    ordered by (first, last) or by (median, first, last) image and cut greedily whenever a chunk
-    would span more than ``width`` images. Ordered images (each point seen by a few neighbouring views) give narrow
-    chunks; one chunk with every image suits small problems. Tries widths of 1.25, 1.5, 2 and 3
-    track lengths and N."""
+    columns shared by every chunk, see ``_dense_chunks``), and costs ``2 (w c + extra)^2 3 K``
+    flops, so chunks should hold points seen in the same few images: points are ordered by
+    (first, last) or by (median, first, last) image and cut greedily whenever a chunk would span
+    more than ``width`` images. Ordered images (each point seen by a few neighbouring views) give
+    narrow chunks; one chunk with every image suits small problems. Tries widths of 1.25, 1.5, 2
+    and 3 track lengths and N."""
     O = img.shape[0]
     P = int(pt.max()) + 1
     by_pt = np.argsort(pt, kind="stable")  # by point, then image (observations are sorted by image)
@@ -407,9 +405,10 @@ def _dense_chunks(
     ``b``. Returns (rows (3 O,), point_rows (3 U e,), used (U,), num_rows, chunks, targets):
     ``rows[3 o + r]`` is the buffer row of row r of observation o's block, ``point_rows`` those of
     the intrinsic blocks of the used points ``used`` (3 rows, e blocks each); chunks are (first
-    flat entry, rows, columns, m0): the chunk's (columns, columns) product is stored at ``m0`` of
-    one flat output, whose entries ``targets`` adds into the flattened (n, n) system (several
-    entries may add into one, e.g. shared intrinsics; padding columns add into entry n n, past it)."""
+    flat entry, rows, columns, products): each product (a0, a1, b0, b1, m0) of the column ranges
+    [a0, a1) and [b0, b1) of the chunk matrix (``_column_parts``) is stored at ``m0`` of one flat
+    output, whose entries ``targets`` adds into the flattened (n, n) system (several entries may add
+    into one, e.g. shared intrinsics; padding columns add into entry n n, past it)."""
     N, c = vmap.shape
     b = 6 if shared_k else c
     e = -(-shared_k // 6)
@@ -457,9 +456,7 @@ def _dense_chunks(
                 a, bb = var[parts[i] * b : parts[i + 1] * b], var[parts[j] * b : parts[j + 1] * b]
                 t = np.minimum(a[:, None] * n + bb[None, :], pad)
                 targets.append(t.ravel())
-                products.append(
-                    (int(parts[i]) * b, int(parts[i + 1]) * b, int(parts[j]) * b, int(parts[j + 1]) * b, m0)
-                )
+                products.append((parts[i] * b, parts[i + 1] * b, parts[j] * b, parts[j + 1] * b, m0))
                 m0 += t.size
         chunks.append((int(offsets[q]) * b, int(3 * K[q]), int(wb[q]) * b, tuple(products)))
     return rows.reshape(-1), point_rows.reshape(-1), used, int(offsets[-1]), chunks, np.concatenate(targets)
@@ -500,14 +497,12 @@ class _Problem:
     by_point: torch.Tensor  # (P, O) sparse CSR 0/1: sums over the observations of each point
     vmap: torch.Tensor  # (N c,) true variable of each virtual camera-side variable
     fold: bool  # vmap is not the identity (intrinsics are refined)
-    own_targets: (
-        torch.Tensor
-    )  # (N c c,) where each entry of an image's own (c, c) block adds in the flat (n, n) system
+    # (N c c,) where each entry of an image's own (c, c) block adds in the flat (n, n) system
+    own_targets: torch.Tensor
     held: torch.Tensor  # indices of the held true camera-side variables (pose_free / intr_free False)
     img_counts: list[int]  # (N,) number of observations of each image (they are contiguous)
-    terms: tuple[
-        bool, bool, bool
-    ]  # the projection has k1, k2, (p1, p2) terms: the model has them or they are non-zero
+    # the projection has k1, k2, (p1, p2) terms: the model has them or they are non-zero
+    terms: tuple[bool, bool, bool]
     # pairs of observations of one point in two images (oriented img[a] < img[b]), in buckets of
     # image-pair blocks of similar size: (first observations (u, m), second observations (u, m),
     # padded with O; where the entries of each (u, c, c) block product and of its transpose add in
@@ -848,7 +843,7 @@ def _cost(prob: _Problem, r: torch.Tensor, config: BAConfig, near: torch.Tensor 
     wt = torch.empty((4,) + s.shape, dtype=s.dtype, device=s.device)
     wd1 = torch.mul(prob.w, d1, out=wt[0])
     if config.robust_curvature > 0 and config.loss in ("soft_l1", "cauchy"):
-        d2 = _robust_curvature(s, config.loss, a).mul_(prob.w)
+        d2 = _robust_curvature(d1, config.loss, a).mul_(prob.w)
         beta = config.robust_curvature
         outer = torch.where(torch.as_tensor(near, device=s.device), 2.0 * min(beta, 0.5), 0.0)
         wb = d2.mul_(torch.where(s < a * a, 2.0 * beta, outer))
@@ -962,12 +957,7 @@ def _solve_step(prob: _Problem, J: torch.Tensor, wt: torch.Tensor, mu: torch.Ten
             Gi = _sum_by(
                 prob.by_point, G[:, 6:].reshape(3 * k, O), _ws(prob, "transposed", (O, 3 * k), J)
             ).view(P, 3, k)
-            Gi_pad = _zeros(
-                prob.dense_points.shape[0],
-                3,
-                prob.dense_point_rows.shape[0] // prob.dense_points.shape[0] // 3 * b,
-                like=J,
-            )
+            Gi_pad = _zeros(prob.dense_points.shape[0], 3, 6 * -(-k // 6), like=J)  # blocks of 6
             Gi_pad[:, :, :k] = Gi.index_select(0, prob.dense_points)
             buf.index_copy_(0, prob.dense_point_rows, Gi_pad.reshape(-1, b))
         for a, b_, o in prob.dense_products:
@@ -1082,7 +1072,7 @@ def _bundle_adjust(poses, cameras, camera_of_image, points, tracks, config, dtyp
     check_every = config.check_every or (1 if on_host else 10)
     # two Jacobian buffers: the current linearisation and the candidate's (swapped on acceptance)
     J_shape = (2, 10 + prob.A.shape[0], obs.shape[0])
-    spare = _ws(prob, "J1", J_shape, X)
+    spare = _ws(prob, "J1", J_shape, X) if on_host else None
     Jr = _project(prob, R, t, params, X, jacobians=True, out=_ws(prob, "J0", J_shape, X))
     cost, wt = _cost(prob, Jr[:, 3], config)
     initial_cost = cost
