@@ -4,12 +4,16 @@ Same cameras (SIMPLE_RADIAL, shared), points, observations, robust loss, refined
 (focal + k1, principal point fixed), gauge fixing of the same kind (one pose + one translation
 coordinate held; COLMAP's TWO_CAMS_FROM_WORLD may pick other images, the cost is gauge-invariant),
 stopping tolerances (function 1e-6, parameter 1e-8, gradient 1e-10, 100 iterations) and thread
-count. Both times are whole calls from the problem to the result: Ceres' is building the
-problem (``create_default_bundle_adjuster``) and ``solve()``, printed beside ``solve()`` alone;
-ours is the whole ``bundle_adjust`` call (its set-up and conversions included). Each solver runs ``--repeats`` times, alternating with the
-other on the same problem, and the fastest run of each is reported (the machine's speed drifts
-by tens of percent over minutes; alternating and taking the minimum keeps the ratio fair). Prints
-a table and one line of median ratios.
+count, and the same stopping rule (the function tolerance is tested on every step computed,
+accepted or not, in both). Both times are whole calls from the problem to the result: Ceres' is
+building the problem (``create_default_bundle_adjuster``) and ``solve()``, printed beside
+``solve()`` alone; ours is the whole ``bundle_adjust`` call (its set-up and conversions included).
+Each solver runs ``--repeats`` times, alternating with the other on the same problem. Two times
+are reported for each: the *cold* first call on the problem (for ours: no buffers kept from an
+earlier call: the kept-buffer cache is cleared before it), and
+the fastest (*warm*) of the repeats (the machine's speed drifts by tens of percent over minutes;
+alternating and taking the minimum keeps that ratio fair). Prints a table and one line of median
+ratios, cold and warm.
 
     python benchmarks/bench_ba.py                       # CPU, 20..500 cameras
     python benchmarks/bench_ba.py --sizes 20 50 --threads 1
@@ -29,6 +33,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from glob3r_ns import bundle_adjustment
 from glob3r_ns.bundle_adjustment import BAConfig, bundle_adjust
 from tests.test_bundle_adjustment import make_scene, perturb
 
@@ -146,36 +151,44 @@ def main() -> None:
         return
 
     header = (
-        f"{'cams':>5} {'points':>7} {'obs':>8} {'ceres s':>8} {'solve s':>8} {'ceres cost':>12} {'it':>3} "
-        f"{'ours s':>8} {'ours cost':>12} {'it':>3} {'cost ratio':>10} {'time ratio':>10}"
+        f"{'cams':>5} {'points':>7} {'obs':>8} {'ceres cold':>10} {'warm':>7} {'solve':>7} {'ceres cost':>12} "
+        f"{'it':>3} {'ours cold':>9} {'warm':>7} {'ours cost':>12} {'it':>3} {'cost ratio':>10} "
+        f"{'cold ratio':>10} {'warm ratio':>10}"
     )
     print(header)
-    cost_ratios, time_ratios, solve_ratios = [], [], []
+    cost_ratios, time_ratios, solve_ratios, cold_ratios = [], [], [], []
     for n in args.sizes:
         scene = make_scene(n, args.points_per_image, args.views_per_point, args.noise_px, k1=-0.05, seed=n)
         poses, cameras, points = perturb(scene, seed=n + 1)
         t_c = t_s = t_o = float("inf")
+        cold_c = cold_o = None
         for _ in range(max(1, args.repeats)):
             rec = to_colmap(poses, cameras, points, scene.tracks)  # Ceres refines it in place
             t, ts, cost_c, init_c, it_c = run_ceres(rec, cfg, args.threads)
+            cold_c = t if cold_c is None else cold_c
             t_c, t_s = min(t_c, t), min(t_s, ts)
+            if cold_o is None:
+                bundle_adjustment._workspace_cache.clear()  # cold: no buffers kept from an earlier call
             t, res = run_ours(poses, cameras, scene.camera_of_image, points, scene.tracks, cfg)
+            cold_o = t if cold_o is None else cold_o
             t_o = min(t_o, t)
         if abs(init_c - res.initial_cost) > 1e-6 * init_c:
             print(f"warning: initial costs differ (ceres {init_c:.6g}, ours {res.initial_cost:.6g})")
         cost_ratios.append(res.final_cost / cost_c)
         time_ratios.append(t_o / t_c)
         solve_ratios.append(t_o / t_s)
+        cold_ratios.append(cold_o / cold_c)
         print(
-            f"{n:5d} {scene.tracks.num_points:7d} {scene.tracks.num_observations:8d} {t_c:8.3f} {t_s:8.3f} {cost_c:12.4f} "
-            f"{it_c:3d} {t_o:8.3f} {res.final_cost:12.4f} {res.iterations:3d} {cost_ratios[-1]:10.5f} "
-            f"{time_ratios[-1]:10.3f}"
+            f"{n:5d} {scene.tracks.num_points:7d} {scene.tracks.num_observations:8d} {cold_c:10.3f} {t_c:7.3f} "
+            f"{t_s:7.3f} {cost_c:12.4f} {it_c:3d} {cold_o:9.3f} {t_o:7.3f} {res.final_cost:12.4f} "
+            f"{res.iterations:3d} {cost_ratios[-1]:10.5f} {cold_ratios[-1]:10.3f} {time_ratios[-1]:10.3f}"
         )
     print(
         f"ours/ceres: final cost ratio median {np.median(cost_ratios):.5f} (max {max(cost_ratios):.5f}), "
-        f"wall time ratio median {np.median(time_ratios):.3f} (max {max(time_ratios):.3f}; against Ceres' "
-        f"solve() alone {np.median(solve_ratios):.3f}, max {max(solve_ratios):.3f}), threads={args.threads}, "
-        f"fastest of {max(1, args.repeats)} alternating runs"
+        f"cold (first call) time ratio median {np.median(cold_ratios):.3f} (max {max(cold_ratios):.3f}), "
+        f"warm (fastest of {max(1, args.repeats)} alternating runs) median {np.median(time_ratios):.3f} "
+        f"(max {max(time_ratios):.3f}; against Ceres' solve() alone {np.median(solve_ratios):.3f}, "
+        f"max {max(solve_ratios):.3f}), threads={args.threads}"
     )
 
 

@@ -1,12 +1,25 @@
-"""Ours against COLMAP (incremental and global mapping, through pycolmap) on the posed real sets.
+"""Ours against COLMAP (incremental and global mapping, through pycolmap) on every posed real set.
 
-    .venv/bin/python benchmarks/bench_reconstruct.py [--sets tum fountain ...] [--methods ...]
+    .venv/bin/python benchmarks/bench_reconstruct.py [--sets tum_fr3_long_office ...] [--methods ...]
 
-Every method runs in a fresh subprocess on the same images (so wall time and peak memory are
-per run), uncalibrated with one shared camera of unknown focal. Scores: registration, AUC@30
-(max of relative-rotation and translation-direction error over all pairs, unregistered images
-counting as failures), RRA@1, RTA@1. Ends with one line of ratios against COLMAP measured in
-the same run.
+Sets are discovered from ``../shared/data``: every folder with a ground-truth ``transforms.json``;
+its images are the folder its frames' ``file_path`` point into. Methods: ``ours`` (default
+``window_mode="auto"``, which prints its choice), ``ours-sequential`` and ``ours-exhaustive``
+(the two explicit modes), ``colmap`` (incremental mapping) and ``glomap`` (COLMAP's global
+mapper).
+
+Fairness: every method runs in a fresh subprocess on the same image files, uncalibrated with one
+shared camera of unknown focal, with 2 CPU threads. The clock starts after the method's imports
+(the COLMAP workers never import torch, so their time and peak memory do not include it; ours are
+charged for nothing before reading the first image either). Feature budgets: ours 2000 SIFT
+features per image on a copy of at most 512 px (``ClassicalFrontendConfig``), COLMAP 8192 SIFT
+features at up to 3200 px with exhaustive matching (its defaults). Dense depth is not computed
+for ours here (COLMAP computes none either).
+
+Scores: registration, AUC@30 and AUC@5 (max of relative-rotation and translation-direction error
+over all pairs, unregistered images counting as failures), RRA@1, RTA@1, focal error. Ends with
+ratios against COLMAP measured in the same run, and flags a mode that collapses (AUC@30 below 0.9
+of the better COLMAP) without the run itself saying so (exit status or warnings).
 """
 
 from __future__ import annotations
@@ -22,40 +35,59 @@ from pathlib import Path
 import numpy as np
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
-SETS = {
-    "tum": ("tum_fr3_long_office", "rgb"),
-    "fountain": ("strecha_fountain_p11_x4", "images"),
-    "herzjesu": ("strecha_herz_jesus_p25_x4", "images"),
-    "lego": ("nerf_synthetic_lego", "train"),
-}
-METHODS = ("ours", "colmap", "glomap")
+OURS = {"ours": "auto", "ours-sequential": "sequential", "ours-exhaustive": "exhaustive"}
+METHODS = (*OURS, "colmap", "glomap")
+
+
+def discover_sets(data: Path = DATA) -> dict[str, Path]:
+    """set name -> image folder, for every folder of ``data`` with a ground-truth transforms.json."""
+    sets: dict[str, Path] = {}
+    if not data.is_dir():
+        return sets
+    for folder in sorted(p for p in data.iterdir() if p.is_dir()):
+        gt = folder / "transforms.json"
+        if not gt.is_file():
+            continue
+        frames = json.loads(gt.read_text()).get("frames", [])
+        if not frames:
+            continue
+        sets[folder.name] = folder / Path(frames[0]["file_path"]).parent
+    return sets
 
 
 def _worker(method: str, image_dir: Path) -> dict:
     """Run one method in this process; return poses, focal and seconds as JSON-able values."""
     import resource
 
-    import torch
+    info: dict = {}
+    if method in OURS:
+        import torch
 
-    torch.set_num_threads(2)
-    t0 = time.perf_counter()
-    if method == "ours":
-        from glob3r_ns.pipeline import reconstruct
+        from glob3r_ns.pipeline import PipelineConfig, reconstruct
 
-        res = reconstruct(image_dir, None)
+        torch.set_num_threads(2)
+        config = PipelineConfig(window_mode=OURS[method])
+        t0 = time.perf_counter()
+        res = reconstruct(image_dir, None, config)
+        seconds = time.perf_counter() - t0
         rec = res.reconstruction
         names, poses = rec.names, rec.poses
         focal = (rec.cameras.params[rec.camera_of_image, 0] / res.images.scales).tolist()
         stages = res.timings
+        info["mode"] = res.plan.mode
+        for key in ("loops_found", "loops_used", "warnings"):
+            if hasattr(res, key):
+                info[key] = getattr(res, key)
     else:
         from glob3r_ns.evaluation.colmap_baseline import run_colmap
 
         with tempfile.TemporaryDirectory() as tmp:
-            r = run_colmap(image_dir, Path(tmp), "incremental" if method == "colmap" else "global")
+            t0 = time.perf_counter()
+            r = run_colmap(image_dir, Path(tmp), "incremental" if method == "colmap" else "global", num_threads=2)
+            seconds = time.perf_counter() - t0
         names, poses = r.names, r.poses
         focal = r.cameras.params[r.camera_of_image, 0].tolist()
         stages = r.timings
-    seconds = time.perf_counter() - t0
     return {
         "names": list(names),
         "R": poses.R.tolist(),
@@ -65,25 +97,34 @@ def _worker(method: str, image_dir: Path) -> dict:
         "seconds": seconds,
         "stages": stages,
         "peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+        **info,
     }
 
 
-def _run(method: str, image_dir: Path) -> dict:
-    out = subprocess.run(
-        [sys.executable, __file__, "--worker", method, "--image-dir", str(image_dir)],
-        capture_output=True,
-        text=True,
-        check=False,
-    )
+def _run(method: str, image_dir: Path, timeout: float | None) -> dict:
+    """One method in a fresh process; {"error": ...} when it fails or times out."""
+    try:
+        out = subprocess.run(
+            [sys.executable, __file__, "--worker", method, "--image-dir", str(image_dir)],
+            capture_output=True,
+            text=True,
+            check=False,
+            timeout=timeout,
+        )
+    except subprocess.TimeoutExpired:
+        return {"error": f"timed out after {timeout:.0f} s"}
     if out.returncode != 0:
-        raise RuntimeError(f"{method} on {image_dir} failed:\n{out.stderr[-3000:]}")
+        tail = out.stderr.strip().splitlines()[-1:] or ["(no message)"]
+        return {"error": f"exit {out.returncode}: {tail[0][:200]}", "stderr": out.stderr[-3000:]}
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
 def main() -> None:
+    sets = discover_sets()
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--sets", nargs="+", default=list(SETS), choices=list(SETS))
+    ap.add_argument("--sets", nargs="+", default=list(sets), help=f"default: every posed set ({', '.join(sets)})")
     ap.add_argument("--methods", nargs="+", default=list(METHODS), choices=list(METHODS))
+    ap.add_argument("--timeout", type=float, default=3600.0, help="seconds per run before it counts as failed")
     ap.add_argument("--worker", choices=METHODS, help=argparse.SUPPRESS)
     ap.add_argument("--image-dir", type=Path, help=argparse.SUPPRESS)
     ap.add_argument("--json", type=Path, help="also write all rows to this JSON file")
@@ -91,22 +132,32 @@ def main() -> None:
     if args.worker:
         print(json.dumps(_worker(args.worker, args.image_dir)))
         return
+    if not sets:
+        sys.exit(f"no posed set under {DATA}: this benchmark needs ../shared/data beside the repository")
+    unknown = [s for s in args.sets if s not in sets]
+    if unknown:
+        sys.exit(f"unknown set(s) {unknown}; posed sets under {DATA}: {', '.join(sets)}")
 
     from glob3r_ns.evaluation.ground_truth import load_ground_truth
     from glob3r_ns.evaluation.metrics import pose_metrics
     from glob3r_ns.types import Poses
 
-    if not DATA.is_dir():
-        sys.exit(f"no data folder at {DATA}: this benchmark needs ../shared/data beside the repository")
     rows = []
-    header = f"{'set':<10}{'method':<8}{'reg':>7}{'AUC@30':>8}{'AUC@5':>7}{'RRA@1':>7}{'RTA@1':>7}{'focal%':>8}{'sec':>8}{'MB':>7}"
+    header = (
+        f"{'set':<26}{'method':<16}{'mode':<11}{'reg':>8}{'AUC@30':>8}{'AUC@5':>7}{'RRA@1':>7}{'RTA@1':>7}"
+        f"{'focal%':>8}{'sec':>8}{'MB':>7}  loops"
+    )
     print(header)
-    print("-" * len(header))
+    print("-" * len(header), flush=True)
     for key in args.sets:
-        folder, sub = SETS[key]
-        gt = load_ground_truth(DATA / folder / "transforms.json")
+        image_dir = sets[key]
+        gt = load_ground_truth(DATA / key / "transforms.json")
         for method in args.methods:
-            r = _run(method, DATA / folder / sub)
+            r = _run(method, image_dir, args.timeout)
+            if "error" in r:
+                rows.append({"set": key, "method": method, "error": r["error"], "auc30": 0.0})
+                print(f"{key:<26}{method:<16}FAILED: {r['error']}", flush=True)
+                continue
             poses = Poses(np.array(r["R"]), np.array(r["t"]), np.array(r["registered"], dtype=bool))
             m = pose_metrics(r["names"], poses, gt, focal_pred=np.array(r["focal"]))
             row = {
@@ -115,30 +166,45 @@ def main() -> None:
                 "seconds": r["seconds"],
                 "peak_mb": r["peak_mb"],
                 "stages": r["stages"],
+                **{k: r[k] for k in ("mode", "loops_found", "loops_used", "warnings") if k in r},
                 **{
                     k: getattr(m, k)
                     for k in ("num_registered", "num_images", "auc30", "auc5", "rra1", "rta1", "focal_error")
                 },
             }
             rows.append(row)
+            loops = f"{r['loops_used']}/{r['loops_found']}" if "loops_found" in r else ""
             print(
-                f"{key:<10}{method:<8}{m.num_registered:>3}/{m.num_images:<3}{m.auc30:>8.3f}{m.auc5:>7.3f}"
-                f"{m.rra1:>7.3f}{m.rta1:>7.3f}{100 * m.focal_error:>8.2f}{r['seconds']:>8.1f}{r['peak_mb']:>7.0f}",
+                f"{key:<26}{method:<16}{r.get('mode', ''):<11}{m.num_registered:>4}/{m.num_images:<3}"
+                f"{m.auc30:>8.3f}{m.auc5:>7.3f}{m.rra1:>7.3f}{m.rta1:>7.3f}{100 * m.focal_error:>8.2f}"
+                f"{r['seconds']:>8.1f}{r['peak_mb']:>7.0f}  {loops}",
                 flush=True,
             )
     if args.json:
         args.json.write_text(json.dumps(rows, indent=1))
-    ratios = []
+    print()
     for key in args.sets:
         by = {r["method"]: r for r in rows if r["set"] == key}
-        if "ours" not in by:
-            continue
         best = max((by[m]["auc30"] for m in ("colmap", "glomap") if m in by), default=float("nan"))
-        t_ratio = by["ours"]["seconds"] / by["colmap"]["seconds"] if "colmap" in by else float("nan")
-        ratios.append(
-            f"{key}: AUC@30 ours/best-COLMAP {by['ours']['auc30'] / best:.3f}, time ours/COLMAP {t_ratio:.2f}"
-        )
-    print("ratios | " + " | ".join(ratios))
+        parts = []
+        for method in OURS:
+            if method not in by:
+                continue
+            auc = by[method]["auc30"]
+            flag = ""
+            if auc < 0.9 * best and not by[method].get("warnings") and "error" not in by[method]:
+                flag = " COLLAPSED SILENTLY"
+            parts.append(f"{method} AUC@30/best-COLMAP {auc / best:.3f}{flag}")
+        explicit = [by[m]["auc30"] for m in ("ours-sequential", "ours-exhaustive") if m in by]
+        if "ours" in by and explicit:
+            parts.append(f"auto - better explicit mode {by['ours']['auc30'] - max(explicit):+.3f}")
+        if "ours" in by and "colmap" in by and "seconds" in by["ours"] and "seconds" in by["colmap"]:
+            parts.append(f"time ours/COLMAP {by['ours']['seconds'] / by['colmap']['seconds']:.2f}")
+        if "ours" in by and "focal_error" in by["ours"]:
+            colmap_focal = [by[m]["focal_error"] for m in ("colmap", "glomap") if "focal_error" in by.get(m, {})]
+            if colmap_focal:
+                parts.append(f"focal err ours {100 * by['ours']['focal_error']:.2f}% / COLMAP {100 * min(colmap_focal):.2f}%")
+        print(f"ratios {key} | " + " | ".join(parts))
 
 
 if __name__ == "__main__":

@@ -112,7 +112,8 @@ class BAConfig:
     docstring): 0 is plain iteratively re-weighted least squares (as Ceres), 1 the full term (still
     positive definite for inliers); 0.5 converged in the fewest iterations to the same minimum."""
     function_tolerance: float = 1e-6
-    """Stop when an accepted step changes the cost by less than this fraction (Ceres' function_tolerance)."""
+    """Stop when a computed step (accepted or not, as in Ceres) changes the cost by at most this
+    fraction of it (Ceres' function_tolerance)."""
     parameter_tolerance: float = 1e-8
     """Stop when ``|dx| <= tol * (|x| + tol)`` (Ceres' parameter_tolerance)."""
     gradient_tolerance: float = 1e-10
@@ -1100,7 +1101,9 @@ def _bundle_adjust(poses, cameras, camera_of_image, points, tracks, config, dtyp
         grown = radius / torch.clamp(1.0 - (2.0 * gain - 1.0) ** 3, min=1.0 / 3.0)
         radius = torch.where(accept, torch.clamp(grown, max=1e16), torch.where(done, radius, radius / factor))
         factor = torch.where(accept, torch.full_like(factor, 2.0), torch.where(done, factor, factor * 2.0))
-        func_conv = accept & ((cost - new_cost).abs() <= ftol * cost)
+        # Ceres' rule: the function tolerance is tested on every step computed, accepted or not
+        # (a rejected step whose cost change is within it also ends the solve, at the current state)
+        func_conv = ok & torch.isfinite(new_cost) & ~done & ((cost - new_cost).abs() <= ftol * cost)
         near = near | (accept & (cost - new_cost < _NEAR * cost))
         cost = torch.where(accept, new_cost, cost)
         iterations = iterations + (~done).long()
