@@ -48,6 +48,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from glob3r_ns.output_dir import mkdtemp, mkstemp
 from glob3r_ns.types import CameraModel, DenseDepth, ImageSet, Reconstruction
 
 __all__ = [
@@ -187,8 +188,9 @@ def depth_file_name(image_name: str) -> str:
 
 
 def _atomic_write_text(path: Path, text: str) -> None:
-    """Write ``text`` to a temporary file beside ``path``, fsync, then ``os.replace`` it."""
-    fd, tmp = tempfile.mkstemp(prefix=_TMP_PREFIX, dir=path.parent)
+    """Write ``text`` to a temporary file beside ``path``, fsync, then ``os.replace`` it (the file
+    gets the umask's mode, 0644 under umask 022, not mkstemp's 0600)."""
+    fd, tmp = mkstemp(prefix=_TMP_PREFIX, dir=path.parent)
     try:
         with os.fdopen(fd, "w", encoding="utf-8") as f:
             f.write(text)
@@ -201,7 +203,8 @@ def _atomic_write_text(path: Path, text: str) -> None:
 
 
 def _new_tmp_dir(output_dir: Path) -> Path:
-    return Path(tempfile.mkdtemp(prefix=_TMP_PREFIX, dir=output_dir))
+    """A temporary folder in ``output_dir`` with the umask's mode (0755, not mkdtemp's 0700)."""
+    return mkdtemp(prefix=_TMP_PREFIX, dir=output_dir)
 
 
 def _swap_dir_in(tmp_dir: Path, final_dir: Path) -> None:
@@ -350,7 +353,7 @@ def _copy_images(images: ImageSet, image_dir: Path, file_names: list[str]) -> No
             continue
         if not src.is_file():
             raise FileNotFoundError(f"Image {src} is missing; export copies the originals from ImageSet.root")
-        fd, tmp = tempfile.mkstemp(prefix=_TMP_PREFIX, suffix=Path(out_name).suffix, dir=image_dir)
+        fd, tmp = mkstemp(prefix=_TMP_PREFIX, suffix=Path(out_name).suffix, dir=image_dir)
         os.close(fd)
         try:
             copy_image_upright(src, Path(tmp))

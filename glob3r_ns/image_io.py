@@ -44,7 +44,9 @@ __all__ = [
     "SUPPORTED_EXTENSIONS",
     "ImageLoadError",
     "OrderGuess",
+    "check_no_duplicates",
     "detect_ordered",
+    "duplicate_files",
     "exif_focal_px",
     "find_images",
     "load_image",
@@ -98,6 +100,45 @@ def find_images(root: Path, recursive: bool = False) -> list[Path]:
         and not any(part.startswith(".") for part in p.relative_to(root).parts)
     ]
     return sorted(found, key=lambda p: natural_key(p.relative_to(root).as_posix()))
+
+
+def duplicate_files(paths: Sequence[Path]) -> list[list[Path]]:
+    """Groups (two or more) of byte-identical files among ``paths``, in input order.
+
+    Only files of equal size are hashed, so a set without duplicates costs one ``stat`` each.
+    """
+    import hashlib
+
+    by_size: dict[int, list[Path]] = {}
+    for p in paths:
+        by_size.setdefault(Path(p).stat().st_size, []).append(Path(p))
+    groups: dict[str, list[Path]] = {}
+    for same in by_size.values():
+        if len(same) < 2:
+            continue
+        for p in same:
+            digest = hashlib.sha256()
+            with open(p, "rb") as f:
+                for block in iter(lambda: f.read(1 << 20), b""):
+                    digest.update(block)
+            groups.setdefault(digest.hexdigest(), []).append(p)
+    order = {p: k for k, p in enumerate(paths)}
+    found = [sorted(g, key=order.__getitem__) for g in groups.values() if len(g) > 1]
+    return sorted(found, key=lambda g: order[g[0]])
+
+
+def check_no_duplicates(paths: Sequence[Path], root: Path) -> None:
+    """Raise ImageLoadError naming the identical files among ``paths`` (relative to ``root``):
+    two copies of one image are one view, with no baseline between them."""
+    groups = duplicate_files(paths)
+    if not groups:
+        return
+    listing = "; ".join(" = ".join(Path(p).relative_to(root).as_posix() for p in g) for g in groups[:5])
+    more = f" (and {len(groups) - 5} more groups)" if len(groups) > 5 else ""
+    raise ImageLoadError(
+        f"{sum(len(g) for g in groups)} files in {root} are duplicates (identical files): {listing}{more}; "
+        "keep one file of each group (two copies of a photo are one view, with no baseline between them)"
+    )
 
 
 # --------------------------------------------------------------------------------------------
@@ -348,7 +389,7 @@ def load_image_set(
         if not skip_corrupt:
             raise ImageLoadError(
                 f"{len(bad)} of {len(paths)} files in {root} cannot be decoded: {listing}. "
-                "Remove or re-export them, or pass skip_corrupt=True to ignore them."
+                "Remove or re-export them."
             )
         if len(names) >= _MIN_IMAGES:
             log.warning("Skipping %d undecodable files in %s: %s", len(bad), root, listing)

@@ -14,34 +14,49 @@ glob3r`` still works, and reinstalling glob3r-ns brings the subcommand back); un
 glob3r-ns removes the script file (reinstall nerfstudio to get its own back).
 
 What a run does, in order, touching nothing before every input check has passed:
-1. checks the input (exists, has images / decodes as a video, output not inside it, output
-   writable) and fails with one line naming the fix and exit code 1;
-2. builds everything in a staging folder ``OUT/.glob3r-tmp-*``: ``images/`` (copies renamed
+1. checks the input (exists, has images / decodes as a video, no duplicate files) and the output
+   folder (``glob3r_ns.output_dir.check_output_dir``: not a file, not the input or inside it,
+   writable) and fails with one line on stderr naming the fix and exit code 1;
+2. locks OUT (``OUT/.glob3r.lock``; a second run into it refuses) and checks that every path it
+   may replace holds only files an earlier run of ours wrote (``OUT/.glob3r-manifest.json``);
+3. builds everything in a staging folder ``OUT/.glob3r-tmp-*``: ``images/`` (copies renamed
    ``frame_00001.ext`` like nerfstudio, EXIF orientation applied, or frames sampled from the
    video), ``images_2/4/8``, then the reconstruction and its export (``glob3r_ns.export``);
-3. moves our outputs into OUT, removing transforms.json first and writing it last, so a killed
+4. moves our outputs into OUT, removing transforms.json first and writing it last, so a killed
    run never leaves a transforms.json that points at a mix of old and new files. Files in OUT
    that are not ours are never touched.
+
+Sequence or unordered set is decided on the user's original file names (before the renaming),
+as ``glob3r-ns reconstruct`` decides it. Messages name the user's files, never the staging copy.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import logging
-import os
-import shutil
+import re
 import sys
 import tempfile
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated, Literal
 
 import numpy as np
 import tyro
+from glob3r_ns.scripts.cli import (
+    EXIT_ERROR,
+    EXIT_LOW_REGISTRATION,
+    EXIT_OK,
+    demo_status,
+    error,
+    process_data_entrypoint,
+)
 from glob3r_ns.scripts.console import CONSOLE, make_progress, pose_error_table, stage_time_table
 
 from glob3r_ns.export import copy_image_upright, export_reconstruction, write_downscales
+from glob3r_ns.output_dir import OutputDirError, OutputSession, check_output_dir
 from glob3r_ns.pipeline import PipelineConfig
 from glob3r_ns.synthetic import SyntheticConfig
 from glob3r_ns.types import CameraModel
@@ -51,7 +66,6 @@ __all__ = ["ProcessDataError", "ProcessGlob3r", "commands", "entrypoint", "glob3
 logger = logging.getLogger(__name__)
 
 VIDEO_EXTENSIONS = (".mp4", ".mov", ".avi", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg", ".wmv", ".mts")
-STAGING_PREFIX = ".glob3r-tmp-"
 CAMERA_TYPES = {"perspective": CameraModel.OPENCV, "pinhole": CameraModel.PINHOLE}
 CAMERA_TYPES["simple_pinhole"] = CameraModel.SIMPLE_PINHOLE
 
@@ -63,39 +77,27 @@ class ProcessDataError(ValueError):
 # ----------------------------------------------------------------------------- input checks
 
 
-def _inside(child: Path, parent: Path) -> bool:
-    child, parent = child.resolve(), parent.resolve()
-    return child == parent or parent in child.parents
+def _outputs(num_downscales: int, images: bool) -> tuple[list[str], list[str]]:
+    """(paths this run may write, stale paths of ours it removes), relative to OUT."""
+    n = max(num_downscales, 0)
+    writes = ["transforms.json", "sparse_pc.ply", "sparse/0", "depth", "confidence"]
+    writes += [f"depths_{2**k}" for k in range(1, n + 1)]
+    stale = [f"depths_{2**k}" for k in range(n + 1, 8)]
+    if images:
+        writes += ["images"] + [f"images_{2**k}" for k in range(1, n + 1)]
+        stale += [f"images_{2**k}" for k in range(n + 1, 8)]
+    return writes, stale
 
 
-def _check_writable(output_dir: Path) -> None:
-    if output_dir.exists() and not output_dir.is_dir():
-        raise ProcessDataError(
-            f"--output-dir {output_dir} is a file; pass a folder (it is created if missing)"
-        )
-    probe = output_dir
-    while not probe.exists():
-        probe = probe.parent
-    message = f"cannot write to {probe}; choose an --output-dir you can write to (or fix its permissions)"
-    if not os.access(probe, os.W_OK | os.X_OK):
-        raise ProcessDataError(message)
-    try:  # permissions can lie (root, read-only mounts): try it with a hidden file, removed at once
-        fd, name = tempfile.mkstemp(prefix=STAGING_PREFIX, dir=probe)
-        os.close(fd)
-        os.unlink(name)
-    except OSError as err:
-        raise ProcessDataError(message) from err
-
-
-def _our_output_paths(output_dir: Path) -> list[Path]:
-    names = ["images", "depth", "confidence", "sparse/0", "sparse_pc.ply", "transforms.json"]
-    names += [f"images_{2**k}" for k in range(1, 8)] + [f"depths_{2**k}" for k in range(1, 8)]
-    return [output_dir / n for n in names]
-
-
-def check_inputs(data: Path, output_dir: Path, skip_image_processing: bool) -> Literal["images", "video"]:
+def check_inputs(
+    data: Path,
+    output_dir: Path,
+    skip_image_processing: bool,
+    num_downscales: int = 3,
+    num_frames_target: int = 300,
+) -> Literal["images", "video"]:
     """Validate ``--data`` and ``--output-dir`` before anything is written; returns the input kind."""
-    from glob3r_ns.image_io import find_images
+    from glob3r_ns.image_io import check_no_duplicates, find_images
 
     if not data.exists():
         raise ProcessDataError(f"--data {data} does not exist; pass a folder of images or a video file")
@@ -109,6 +111,11 @@ def check_inputs(data: Path, output_dir: Path, skip_image_processing: bool) -> L
             raise ProcessDataError(
                 "--skip-image-processing reuses a folder of images, not a video; drop the flag to extract frames"
             )
+        if num_frames_target < 2:
+            raise ProcessDataError(
+                f"--num-frames-target {num_frames_target}: structure from motion needs at least 2 frames; "
+                "pass --num-frames-target 2 or more (default 300)"
+            )
         kind: Literal["images", "video"] = "video"
     else:
         if not find_images(data):
@@ -117,21 +124,26 @@ def check_inputs(data: Path, output_dir: Path, skip_image_processing: bool) -> L
                 "in it); pass the folder that contains the images"
             )
         kind = "images"
-        if _inside(output_dir, data):
-            raise ProcessDataError(
-                f"--output-dir {output_dir} is inside the input folder {data}; choose a folder outside it, "
-                f"e.g. --output-dir {data.resolve().parent / (data.resolve().name + '_glob3r')}"
-            )
-    replaced = [p for p in _our_output_paths(output_dir) if _inside(data, p)]
-    if replaced and not (skip_image_processing and data.resolve() == (output_dir / "images").resolve()):
-        raise ProcessDataError(
-            f"--data {data} is inside {replaced[0]}, which this run replaces; move the input elsewhere "
-            "(or add --skip-image-processing to reuse OUT/images as it is)"
-        )
-    _check_writable(output_dir)
+    writes, _ = _outputs(num_downscales, images=not skip_image_processing)
+    allowed = [output_dir / "images"] if skip_image_processing else []
+    try:
+        check_output_dir(output_dir, "--output-dir", [("--data", data)], writes, allowed)
+    except OutputDirError as err:
+        if (output_dir / "images").exists() and _same(data, output_dir / "images"):
+            raise ProcessDataError(f"{err} (or add --skip-image-processing to reuse OUT/images as it is)") from err
+        raise
+    if kind == "images":
+        try:
+            check_no_duplicates(find_images(data), data)
+        except ValueError as err:
+            raise ProcessDataError(str(err)) from err
     if kind == "video":
         _probe_video(data)
     return kind
+
+
+def _same(a: Path, b: Path) -> bool:
+    return Path(a).resolve() == Path(b).resolve()
 
 
 def _probe_video(path: Path) -> None:
@@ -197,49 +209,40 @@ def copy_input_images(sources: list[Path], image_dir: Path, progress=None) -> di
     """Copy ``sources`` to ``image_dir/frame_00001<ext>, ...`` in order (nerfstudio's naming);
     returns {source name: new name}."""
     task = progress.add_task("copy images", total=len(sources)) if progress is not None else None
-    renamed = {}
+    renamed, bad = {}, []
     for k, src in enumerate(sources):
         name = f"frame_{k + 1:05d}{src.suffix}"
-        copy_image_upright(src, image_dir / name)
+        try:
+            copy_image_upright(src, image_dir / name)
+        except (OSError, SyntaxError, ValueError) as err:  # Pillow: UnidentifiedImageError, bad EXIF
+            if isinstance(err, OSError) and err.filename is not None and Path(err.filename) != src:
+                raise  # writing the copy failed: not the user's file
+            bad.append(f"{src.name} ({err})")
         renamed[src.name] = name
         if task is not None:
             progress.advance(task)
+    if bad:
+        raise ProcessDataError(
+            f"{len(bad)} of {len(sources)} files in {sources[0].parent} cannot be decoded: {'; '.join(bad)}. "
+            "Remove or re-export them."
+        )
     return renamed
 
 
-# ----------------------------------------------------------------------------- commit
-
-
-def _remove(path: Path) -> None:
-    if path.is_dir() and not path.is_symlink():
-        shutil.rmtree(path)
-    elif path.exists() or path.is_symlink():
-        path.unlink()
-
-
-def commit_outputs(staging: Path, output_dir: Path, replace_images: bool) -> None:
-    """Move our outputs from ``staging`` into ``output_dir``: transforms.json is removed first and
-    moved in last; our stale outputs (e.g. ``images_8`` from a run with more downscales) go."""
-    (output_dir / "transforms.json").unlink(missing_ok=True)
-    for target in _our_output_paths(output_dir):
-        rel = target.relative_to(output_dir)
-        if rel.as_posix() == "transforms.json":
-            continue
-        if rel.parts[0].startswith("images") and not replace_images:
-            continue
-        source = staging / rel
-        if source.exists():
-            target.parent.mkdir(parents=True, exist_ok=True)
-            if target.exists():
-                trash = Path(tempfile.mkdtemp(prefix=STAGING_PREFIX, dir=output_dir)) / "old"
-                os.replace(target, trash)
-                os.replace(source, target)
-                shutil.rmtree(trash.parent, ignore_errors=True)
-            else:
-                os.replace(source, target)
-        elif target.exists():
-            _remove(target)
-    os.replace(staging / "transforms.json", output_dir / "transforms.json")
+def user_message(text: str, copies: Path, data: Path, renamed: dict[str, str]) -> str:
+    """``text`` with the staging copies (``copies/frame_00005.jpg``) named as the user's files
+    (``data/0004.jpg``): messages must name files the user can find."""
+    original = {new: old for old, new in renamed.items()}
+    for folder in {str(copies), str(copies.resolve())}:
+        text = re.sub(
+            re.escape(folder) + r"/(frame_\d{5}\.\w+)",
+            lambda m: str(data / original.get(m.group(1), m.group(1))),
+            text,
+        )
+        text = text.replace(folder, str(data))
+    if original:
+        text = re.sub(r"\bframe_\d{5}\.\w+", lambda m: original.get(m.group(0), m.group(0)), text)
+    return text
 
 
 # ----------------------------------------------------------------------------- the command
@@ -269,8 +272,8 @@ class ProcessGlob3r:
     output_dir: Path
     """Path to the output directory (created if missing; only our own outputs in it are replaced)."""
     data: Path | None = None
-    """Path the data, either a video file or a directory of images. Without it, a synthetic scene
-    with known cameras is rendered, processed and its pose error printed."""
+    """Path to the data, either a video file or a directory of images. Without it, a synthetic
+    scene with known cameras is rendered, processed and its pose error printed."""
     num_downscales: int = 3
     """Number of times to downscale the images. Downscales by 2 each time. For example a value of 3
     will downscale the images by 2x, 4x, and 8x."""
@@ -289,6 +292,13 @@ class ProcessGlob3r:
     """If True, use the GPU when CUDA is available (frontend and bundle adjustment); else the CPU."""
     depth_scale_to_integer_factor: float = 1000.0
     """Depth PNG value per scene unit; nerfstudio's default depth_unit_scale_factor 1e-3 reads 1000."""
+    min_registered_fraction: float = 0.5
+    """Exit with status 3 (outputs still written) when fewer than this fraction of the images
+    are registered."""
+    rotation_only: bool = False
+    """When the camera only rotated (detected and warned about in any case), write a
+    rotation-only result: every camera at the same centre, points on the unit sphere, focal
+    length from the homographies; never a made-up baseline."""
     verbose: bool = False
     """If True, print extra logging."""
     pipeline: Annotated[PipelineConfig, tyro.conf.arg(name="")] = field(default_factory=PipelineConfig)
@@ -296,13 +306,24 @@ class ProcessGlob3r:
     synthetic: SyntheticConfig = field(default_factory=SyntheticConfig)
     """The embedded synthetic scene (used only without --data)."""
 
-    def pipeline_config(self, kind: Literal["images", "video"]) -> PipelineConfig:
-        """The pipeline config with the ns-process-data style options applied."""
+    def pipeline_config(
+        self, kind: Literal["images", "video"], original_names: Sequence[str] | None = None
+    ) -> PipelineConfig:
+        """The pipeline config with the ns-process-data style options applied.
+
+        original_names: the user's file names; with ``--ordered auto`` they decide sequence or
+        set (the copies are renamed frame_00001..., which always look like a sequence)."""
         import torch
+
+        from glob3r_ns.image_io import detect_ordered
 
         cfg = self.pipeline
         if kind == "video":
             cfg = dataclasses.replace(cfg, ordered="yes")
+        elif cfg.ordered == "auto" and original_names is not None:
+            guess = detect_ordered(list(original_names))
+            logger.info("--data treated as %s: %s", "a sequence" if guess.ordered else "a set", guess.reason)
+            cfg = dataclasses.replace(cfg, ordered="yes" if guess.ordered else "no")
         if self.matching_method is not None:
             cfg = dataclasses.replace(cfg, window_mode=self.matching_method)
         if self.camera_type is not None:
@@ -310,31 +331,37 @@ class ProcessGlob3r:
         device = "cuda" if (self.gpu and torch.cuda.is_available()) else "cpu"
         return _with_device(cfg, device)
 
-    def main(self) -> None:
-        """Run the command (raises ProcessDataError on bad input; see ``entrypoint``)."""
+    def main(self) -> int:
+        """Run the command; the exit status (raises ProcessDataError on bad input; see ``_run``)."""
         logging.basicConfig(level=logging.INFO if self.verbose else logging.WARNING, format="%(message)s")
         if self.data is None:
-            self._demo()
-            return
-        self.run(self.data)
+            return demo_status(self._demo(), "ns-process-data glob3r")
+        result, _export, _renamed = self.run(self.data)
+        return EXIT_OK if self._enough(result) else EXIT_LOW_REGISTRATION
+
+    def _enough(self, result) -> bool:
+        rec = result.reconstruction
+        return rec.num_registered >= self.min_registered_fraction * len(rec.names)
 
     def run(self, data: Path):
         """Process ``data`` into ``self.output_dir``; returns (PipelineResult, ExportResult, renamed)."""
         from glob3r_ns.image_io import ImageLoadError, find_images
         from glob3r_ns.pipeline import ReconstructionError, reconstruct
+        from glob3r_ns.rotation_only import handle_pure_rotation
 
         data, output_dir = Path(data), Path(self.output_dir)
-        kind = check_inputs(data, output_dir, self.skip_image_processing)
-        config = self.pipeline_config(kind)
-        created = not output_dir.exists()
-        output_dir.mkdir(parents=True, exist_ok=True)
-        for stale in output_dir.glob(STAGING_PREFIX + "*"):  # left by a killed run
-            _remove(stale)
-        staging = Path(tempfile.mkdtemp(prefix=STAGING_PREFIX, dir=output_dir))
+        kind = check_inputs(
+            data, output_dir, self.skip_image_processing, self.num_downscales, self.num_frames_target
+        )
+        sources = find_images(data) if kind == "images" else []
+        names = [p.relative_to(data).as_posix() for p in sources] if not self.skip_image_processing else None
+        config = self.pipeline_config(kind, names if kind == "images" else None)
+        writes, stale = _outputs(self.num_downscales, images=not self.skip_image_processing)
         t_start = time.perf_counter()
         timings: dict[str, float] = {}
         renamed: dict[str, str] = {}
-        try:
+        with OutputSession(output_dir, "--output-dir", writes, stale) as session:
+            staging = session.staging
             with make_progress() as progress:
                 t0 = time.perf_counter()
                 if self.skip_image_processing:
@@ -345,7 +372,7 @@ class ProcessGlob3r:
                     if kind == "video":
                         extract_video_frames(data, image_dir, self.num_frames_target, progress)
                     else:
-                        renamed = copy_input_images(find_images(data), image_dir, progress)
+                        renamed = copy_input_images(sources, image_dir, progress)
                     timings["copy images"] = time.perf_counter() - t0
                     t0 = time.perf_counter()
                     write_downscales(image_dir, staging, "images", self.num_downscales)
@@ -353,7 +380,9 @@ class ProcessGlob3r:
                 try:
                     result = reconstruct(image_dir, None, config, progress)
                 except (ImageLoadError, ReconstructionError) as err:
-                    raise ProcessDataError(str(err)) from err
+                    where = data if kind == "images" else data.parent
+                    raise ProcessDataError(user_message(str(err), image_dir, where, renamed)) from err
+                result = handle_pure_rotation(result, self.rotation_only, "--rotation-only", CONSOLE)
                 timings.update(result.timings)
                 t0 = time.perf_counter()
                 export = export_reconstruction(
@@ -365,14 +394,8 @@ class ProcessGlob3r:
                     copy_images=False,
                     depth_scale_to_integer_factor=self.depth_scale_to_integer_factor,
                 )
-                commit_outputs(staging, output_dir, replace_images=not self.skip_image_processing)
+                session.commit()
                 timings["export"] = time.perf_counter() - t0
-        except BaseException:
-            shutil.rmtree(staging, ignore_errors=True)
-            if created and not any(output_dir.iterdir()):
-                output_dir.rmdir()
-            raise
-        shutil.rmtree(staging, ignore_errors=True)
         if self.skip_image_processing and data.resolve() != (output_dir / "images").resolve():
             CONSOLE.print(
                 f"[yellow]--skip-image-processing: transforms.json names images/<name>; copy the images of "
@@ -406,6 +429,11 @@ class ProcessGlob3r:
         CONSOLE.print(f"Next: [bold]ns-train nerfacto --data {out}[/bold]")
         if export.depth_dir is not None:
             CONSOLE.print(f"  or: [bold]ns-train depth-nerfacto --data {out} glob3r-data[/bold]")
+        if not self._enough(result):
+            error(
+                f"registered {rec.num_registered} of {n} images, fewer than --min-registered-fraction "
+                f"{self.min_registered_fraction:g}; outputs written, exit status 3"
+            )
 
     def _demo(self):
         """Render, process and score the embedded synthetic scene; returns its PoseMetrics."""
@@ -472,25 +500,38 @@ def commands():
 
 
 def _run(cmd) -> int:
+    """Run a parsed command; expected failures are one ``error:`` line on stderr and status 1."""
+    from glob3r_ns.image_io import ImageLoadError
+
     try:
-        cmd.main()
-    except (ProcessDataError, RuntimeError, ValueError, FileNotFoundError, PermissionError) as err:
-        CONSOLE.print(f"[bold red]error:[/bold red] {err}", soft_wrap=True, highlight=False)
-        return 1
-    return 0
+        code = cmd.main()
+    except (ProcessDataError, OutputDirError, ImageLoadError) as err:
+        error(str(err))
+        return EXIT_ERROR
+    except (RuntimeError, ValueError, FileNotFoundError, PermissionError) as err:
+        error(str(err))  # nerfstudio's subcommands raise these for bad input
+        return EXIT_ERROR
+    return EXIT_OK if code is None else int(code)
+
+
+def cli_main(argv: Sequence[str]) -> int:
+    """Parse ``argv`` with tyro and run it; ``glob3r ...`` is parsed without nerfstudio's union."""
+    tyro.extras.set_accent_color("bright_yellow")
+    argv = list(argv)
+    if argv and argv[0] == "glob3r":
+        return _run(tyro.cli(ProcessGlob3r, args=argv[1:], prog="ns-process-data glob3r"))
+    return _run(tyro.cli(commands(), args=argv))
 
 
 def entrypoint() -> None:
     """Console scripts ``ns-process-data`` and ``glob3r-process-data``: nerfstudio's subcommands and
-    ``glob3r``. Unlike nerfstudio's, errors exit with status 1."""
-    tyro.extras.set_accent_color("bright_yellow")
-    sys.exit(_run(tyro.cli(commands())))
+    ``glob3r`` (path checks before torch is imported: ``cli``). Errors exit with status 1."""
+    process_data_entrypoint()
 
 
 def glob3r_entrypoint() -> None:
     """Only our subcommand's options (``python -m glob3r_ns.scripts.process_data``)."""
-    tyro.extras.set_accent_color("bright_yellow")
-    sys.exit(_run(tyro.cli(ProcessGlob3r)))
+    process_data_entrypoint(["glob3r", *sys.argv[1:]])
 
 
 if __name__ == "__main__":

@@ -274,7 +274,7 @@ def test_corrupt_files_are_all_named(tmp_path):
         _save(tmp_path / f"good{i}.png", _rgb(seed=i))
     (tmp_path / "bad1.jpg").write_bytes(b"not a jpeg at all")
     (tmp_path / "bad2.png").write_bytes(b"\x89PNG\r\n\x1a\n truncated")
-    with pytest.raises(ImageLoadError, match=r"2 of 5 files.*bad1\.jpg.*bad2\.png.*skip_corrupt"):
+    with pytest.raises(ImageLoadError, match=r"2 of 5 files.*bad1\.jpg.*bad2\.png.*Remove or re-export"):
         load_image_set(tmp_path)
 
 

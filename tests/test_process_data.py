@@ -20,9 +20,9 @@ from typing import get_args
 import cv2
 import numpy as np
 import pytest
-from glob3r_ns.scripts import process_data as pd
 from glob3r_ns.scripts.process_data import ProcessGlob3r, _run, commands, extract_video_frames
 
+from glob3r_ns import output_dir as output_dir_module
 from glob3r_ns.types import CameraModel, WindowPlan
 from tests.test_export import FULL_SIZE, make_synthetic_scene
 
@@ -153,12 +153,12 @@ def test_killed_during_commit_leaves_no_transforms_json(tmp_path, scene, monkeyp
             raise KeyboardInterrupt
         return real_replace(src, dst)
 
-    monkeypatch.setattr(pd.os, "replace", dying_replace)
+    monkeypatch.setattr(output_dir_module.os, "replace", dying_replace)
     with pytest.raises(KeyboardInterrupt):
         _run(_cmd(out, data=scene, num_downscales=1))
     assert not (out / "transforms.json").exists()
     assert (out / "notes.txt").read_text() == "mine"
-    monkeypatch.setattr(pd.os, "replace", real_replace)
+    monkeypatch.setattr(output_dir_module.os, "replace", real_replace)
     (out / ".glob3r-tmp-stale").mkdir()  # what a SIGKILL leaves behind
     assert _run(_cmd(out, data=scene, num_downscales=1)) == 0
     assert (out / "transforms.json").exists() and not list(out.glob(".glob3r-tmp-*"))
@@ -281,7 +281,7 @@ def test_bad_input_one_line_error_nothing_touched(tmp_path, scene, capsys, monke
     cmd, expected = _bad_cases(tmp_path, scene)[case]
     before = _snapshot(tmp_path)
     assert _run(cmd) == 1
-    text = capsys.readouterr().out.strip()
+    text = capsys.readouterr().err.strip()
     assert expected in text and text.startswith("error:")
     assert len(text.splitlines()) == 1
     assert _snapshot(tmp_path) == before  # nothing created, nothing changed
@@ -289,10 +289,10 @@ def test_bad_input_one_line_error_nothing_touched(tmp_path, scene, capsys, monke
 
 
 def test_not_writable_without_root(tmp_path, scene, capsys, monkeypatch):
-    monkeypatch.setattr(pd.os, "access", lambda path, mode: False)
+    monkeypatch.setattr(output_dir_module.os, "access", lambda path, mode: False)
     out = tmp_path / "locked" / "out"
     assert _run(_cmd(out, data=scene)) == 1
-    assert "cannot write" in capsys.readouterr().out and not out.parent.exists()
+    assert "cannot write" in capsys.readouterr().err and not out.parent.exists()
 
 
 # ----------------------------------------------------------------------------- subprocess
@@ -355,7 +355,7 @@ def test_cli_bad_input_exit_code(tmp_path):
         timeout=300,
     )
     assert r.returncode == 1
-    assert "does not exist" in r.stdout and not (tmp_path / "out").exists()
+    assert "does not exist" in r.stderr and not (tmp_path / "out").exists()
 
 
 @pytest.mark.slow

@@ -1,0 +1,235 @@
+"""Console-script entry points: the checks a call can fail on before torch is imported.
+
+``glob3r-ns``, ``ns-process-data`` and ``glob3r-process-data`` start here. This module imports
+only the standard library and ``glob3r_ns.output_dir``, so that ``glob3r-ns --help``, a missing
+input or an unusable output folder answer in well under a second; only then is the command's
+module (torch, nerfstudio, tyro) imported and the arguments parsed in full.
+
+Exit status of every command (README "Exit codes"):
+    0    done
+    1    an error with the input, the output folder or the reconstruction (one line on stderr)
+    2    a bad command line (unknown option, bad value)
+    3    ran and wrote its outputs, but registered fewer images than --min-registered-fraction
+    4    the demo (no --images / --data) ran, but its pose error is over the documented bound
+    130  interrupted (Ctrl-C): temporary files removed, the previous outputs left as they were
+"""
+
+from __future__ import annotations
+
+import sys
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+__all__ = [
+    "DEMO_MAX_FOCAL_ERROR",
+    "DEMO_MIN_AUC30",
+    "EXIT_DEMO_POSE_ERROR",
+    "EXIT_ERROR",
+    "EXIT_INTERRUPTED",
+    "EXIT_LOW_REGISTRATION",
+    "EXIT_OK",
+    "EXIT_USAGE",
+    "demo_status",
+    "error",
+    "process_data_entrypoint",
+    "reconstruct_entrypoint",
+    "run_guarded",
+]
+
+EXIT_OK = 0
+EXIT_ERROR = 1
+EXIT_USAGE = 2
+EXIT_LOW_REGISTRATION = 3
+EXIT_DEMO_POSE_ERROR = 4
+EXIT_INTERRUPTED = 130
+
+_IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp", ".webp")  # image_io's list
+_VIDEO_EXTENSIONS = (".mp4", ".mov", ".avi", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg", ".wmv", ".mts")
+
+
+DEMO_MIN_AUC30 = 0.9
+"""A demo (no --images / --data) exits with status 4 when AUC@30 of its poses is below this ..."""
+DEMO_MAX_FOCAL_ERROR = 0.05
+"""... or its focal length is off by more than this fraction (README "Exit codes")."""
+
+
+def demo_status(metrics, command: str) -> int:
+    """Exit status of a demo from its ``evaluation.metrics.PoseMetrics``: 0, or 4 with a line on
+    stderr when the pose error is over the bound."""
+    if metrics.auc30 >= DEMO_MIN_AUC30 and metrics.focal_error <= DEMO_MAX_FOCAL_ERROR:
+        return EXIT_OK
+    error(
+        f"{command} demo: pose error over its bound (AUC@30 {metrics.auc30:.3f}, needs >= {DEMO_MIN_AUC30}; "
+        f"focal error {100 * metrics.focal_error:.1f} %, needs <= {100 * DEMO_MAX_FOCAL_ERROR:.0f} %); "
+        "exit status 4"
+    )
+    return EXIT_DEMO_POSE_ERROR
+
+
+def error(message: str) -> None:
+    """One ``error: ...`` line on stderr."""
+    sys.stderr.write(f"error: {message}\n")
+    sys.stderr.flush()
+
+
+def run_guarded(main: Callable[[], int]) -> None:
+    """Run ``main`` and exit with its status; Ctrl-C is one line on stderr and status 130 (the
+    commands remove their temporary files on the way out)."""
+    try:
+        code = main()
+    except KeyboardInterrupt:
+        sys.stderr.write("\ninterrupted: temporary files removed, earlier outputs left as they were\n")
+        sys.stderr.flush()
+        code = EXIT_INTERRUPTED
+    sys.exit(code)
+
+
+def _option(argv: Sequence[str], name: str) -> str | None:
+    """The value of ``--name VALUE`` / ``--name=VALUE`` in ``argv`` (the last one wins), or None.
+    tyro also accepts underscores for dashes."""
+    value = None
+    names = {name, name.replace("-", "_")}
+    for k, arg in enumerate(argv):
+        key, eq, val = arg.partition("=")
+        if key in names:
+            if eq:
+                value = val
+            elif k + 1 < len(argv) and not argv[k + 1].startswith("--"):
+                value = argv[k + 1]
+    return value
+
+
+def _has_images(folder: Path) -> bool:
+    try:
+        return any(
+            p.suffix.lower() in _IMAGE_EXTENSIONS and not p.name.startswith(".") and p.is_file()
+            for p in folder.iterdir()
+        )
+    except OSError:
+        return False
+
+
+def _precheck(argv: Sequence[str], input_option: str, output_option: str, allow_video: bool) -> str | None:
+    """The first error the paths in ``argv`` make certain, or None (checked again after parsing)."""
+    from glob3r_ns.output_dir import OutputDirError, check_output_dir
+
+    raw_in, raw_out = _option(argv, input_option), _option(argv, output_option)
+    if raw_in is not None:
+        path = Path(raw_in)
+        what = "a folder of images or a video file" if allow_video else "the folder that holds the images"
+        if not path.exists():
+            return f"{input_option} {path} does not exist; pass {what}"
+        if path.is_file() and not (allow_video and path.suffix.lower() in _VIDEO_EXTENSIONS):
+            kind = f"a video ({', '.join(_VIDEO_EXTENSIONS)})" if allow_video else "a folder"
+            return f"{input_option} {path} is a file but not {kind}; pass {what}"
+        if path.is_dir() and not _has_images(path):
+            return (
+                f"{input_option} {path} holds no images (looked for {' '.join(_IMAGE_EXTENSIONS)} directly "
+                "in it); pass the folder that contains the images"
+            )
+    if raw_out is not None:
+        inputs = [(input_option, Path(raw_in))] if raw_in is not None else []
+        try:
+            # Only the cases that hold whatever else the options say: a replaced-input check
+            # depends on --skip-image-processing and is left to the command.
+            check_output_dir(Path(raw_out), output_option, inputs)
+        except OutputDirError as err:
+            return str(err)
+    return None
+
+
+# ----------------------------------------------------------------------------- glob3r-ns
+
+_RECONSTRUCT_HELP = """\
+usage: glob3r-ns [-h] {reconstruct}
+
+Glob3R global structure from motion for Nerfstudio.
+
+subcommands:
+  reconstruct   Estimate camera poses, intrinsics and sparse points of a folder of images
+                (glob3r-ns reconstruct --images DIR --output OUT; see glob3r-ns reconstruct --help).
+"""
+
+_RECONSTRUCT_FLAGS = (
+    "--images",
+    "--output",
+    "--verbose",
+    "--no-verbose",
+    "--min-registered-fraction",
+    "--rotation-only",
+    "--no-rotation-only",
+    "-h",
+    "--help",
+)
+_RECONSTRUCT_GROUPS = ("--pipeline.", "--synthetic.")
+
+
+def reconstruct_entrypoint(argv: Sequence[str] | None = None) -> None:
+    """Console script ``glob3r-ns``."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+
+    def main() -> int:
+        if not argv or argv[0] in ("-h", "--help"):
+            sys.stdout.write(_RECONSTRUCT_HELP)
+            return EXIT_OK if argv else EXIT_USAGE
+        if argv[0] != "reconstruct":
+            error(f"unknown subcommand {argv[0]!r}; the subcommand is reconstruct (glob3r-ns --help)")
+            return EXIT_USAGE
+        rest = argv[1:]
+        if "-h" not in rest and "--help" not in rest:
+            for arg in rest:
+                key = arg.partition("=")[0].replace("_", "-")
+                if (
+                    arg.startswith("-")
+                    and key not in _RECONSTRUCT_FLAGS
+                    and not key.startswith(_RECONSTRUCT_GROUPS)
+                ):
+                    error(f"unknown option {arg.partition('=')[0]}; see glob3r-ns reconstruct --help")
+                    return EXIT_USAGE
+            problem = _precheck(rest, "--images", "--output", allow_video=False)
+            if problem is not None:
+                error(problem)
+                return EXIT_ERROR
+        from glob3r_ns.scripts.reconstruct import cli_main
+
+        return cli_main(argv)
+
+    run_guarded(main)
+
+
+# ----------------------------------------------------------------------------- ns-process-data
+
+
+def process_data_entrypoint(argv: Sequence[str] | None = None) -> None:
+    """Console scripts ``ns-process-data`` and ``glob3r-process-data``: nerfstudio's subcommands
+    and ``glob3r``. ``glob3r`` alone is parsed without importing nerfstudio's subcommands."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+
+    def main() -> int:
+        if argv and argv[0] == "glob3r" and "-h" not in argv and "--help" not in argv:
+            problem = _precheck(argv[1:], "--data", "--output-dir", allow_video=True)
+            frames = _option(argv[1:], "--num-frames-target")
+            if problem is None and frames is not None and frames.lstrip("-").isdigit() and int(frames) < 2:
+                problem = (
+                    f"--num-frames-target {frames}: structure from motion needs at least 2 frames; "
+                    "pass --num-frames-target 2 or more (default 300)"
+                )
+            if problem is not None:
+                error(problem)
+                return EXIT_ERROR
+        from glob3r_ns.scripts.process_data import cli_main
+
+        return cli_main(argv)
+
+    run_guarded(main)
+
+
+if __name__ == "__main__":  # python -m glob3r_ns.scripts.cli {glob3r-ns|ns-process-data} ARGS...
+    _which = sys.argv[1] if len(sys.argv) > 1 else ""
+    if _which == "ns-process-data":
+        process_data_entrypoint(sys.argv[2:])
+    elif _which == "glob3r-ns":
+        reconstruct_entrypoint(sys.argv[2:])
+    else:
+        error("usage: python -m glob3r_ns.scripts.cli {glob3r-ns|ns-process-data} ARGS...")
+        sys.exit(EXIT_USAGE)
