@@ -166,7 +166,8 @@ def _check_writable(output_dir: Path, option: str) -> None:
     probe = Path(output_dir)
     while not probe.exists():
         probe = probe.parent
-    message = f"cannot write to {probe}; choose a {option} you can write to (or fix its permissions)"
+    where = f"{output_dir}" if probe == Path(output_dir) else f"{output_dir} ({probe} is not writable)"
+    message = f"cannot write to {where}; choose a {option} you can write to (or fix its permissions)"
     if not os.access(probe, os.W_OK | os.X_OK):
         raise OutputDirError(message)
     try:  # permissions can lie (root, read-only mounts): try it with a hidden file, removed at once

@@ -79,8 +79,32 @@ class PosesCommand:
             from glob3r_ns.evaluation.colmap_baseline import list_images
 
             names = sort_names(list_images(self.gt_image_names))
-        gt = load_ground_truth(self.ground_truth, image_names=names)
-        pred = load_ground_truth(self.prediction)  # the same readers parse a method's output
+        if not self.prediction.exists():
+            _error(
+                f"--prediction {self.prediction}: prediction not found (pass the method's transforms.json, its folder or a COLMAP model)"
+            )
+            return 1
+        if not self.ground_truth.exists():
+            _error(f"--ground-truth {self.ground_truth}: ground truth not found")
+            return 1
+        try:
+            gt = load_ground_truth(self.ground_truth, image_names=names)
+            pred = load_ground_truth(self.prediction)  # the same readers parse a method's output
+        except json.JSONDecodeError as err:
+            _error(f"{_json_file(err, self.prediction, self.ground_truth)}")
+            return 1
+        except (ValueError, FileNotFoundError) as err:
+            _error(str(err))
+            return 1
+        matched = {Path(n).name for n in pred.names} & set(gt.names)
+        if not matched:
+            _error(
+                f"no image name of --prediction {self.prediction} ({len(pred.names)} images, e.g. "
+                f"{Path(pred.names[0]).name if pred.names else '-'}) matches one of --ground-truth "
+                f"{self.ground_truth} ({len(gt.names)} images, e.g. {gt.names[0] if gt.names else '-'}); "
+                "poses are matched by file name: score the prediction against the ground truth of the same images"
+            )
+            return 1
         focal = None
         if pred.cameras is not None and gt.cameras is not None:
             row = pred.index()
@@ -96,6 +120,28 @@ class PosesCommand:
             self.json_out.parent.mkdir(parents=True, exist_ok=True)
             self.json_out.write_text(json.dumps({k: _json_num(v) for k, v in rows}, indent=1))
         return 0
+
+
+def _error(message: str) -> None:
+    """One ``error:`` line on stderr."""
+    sys.stderr.write(f"error: {message}\n")
+
+
+def _json_file(err: json.JSONDecodeError, *candidates: Path) -> str:
+    """A message naming the JSON file ``err`` came from (``candidates``: what the user passed)."""
+    for c in candidates:
+        f = c / "transforms.json" if c.is_dir() else c
+        if f.suffix.lower() == ".json" and f.is_file():
+            try:
+                json.loads(f.read_text(encoding="utf-8"))
+            except json.JSONDecodeError:
+                return (
+                    f"{f} is not valid JSON ({err.msg} at line {err.lineno}, column {err.colno}); the file "
+                    "may be truncated: rerun the command that wrote it"
+                )
+            except (OSError, UnicodeDecodeError):
+                continue
+    return f"invalid JSON ({err}); check the files passed"
 
 
 def _print_table(markdown: str) -> None:
@@ -240,12 +286,16 @@ class CompareCommand:
             progress=console.log,
         )
         if not results:
-            console.print("[red]every method failed; see the log above[/red]")
+            _error("every method failed; see the log above")
             return 1
         reference = self.reference if any(r.output.method == self.reference for r in results) else None
         _print_table(pose_table(results, reference))
         path = write_report(self.output_dir, _images_scene_name(self.images), results, gt, reference)
         console.print(f"report: {path}")
+        failed = [m for m in self.methods if not any(r.output.method == m for r in results)]
+        if failed:
+            _error(f"{', '.join(failed)} failed (left out of the table; see the log above)")
+            return 1
         return 0
 
 
@@ -289,7 +339,11 @@ def entrypoint() -> None:
         {"poses": PosesCommand, "psnr": PsnrCommand, "compare": CompareCommand, "tnt": TntCommand},
         prog="glob3r-eval",
     )
-    sys.exit(cmd.main())
+    try:
+        sys.exit(cmd.main())
+    except KeyboardInterrupt:
+        sys.stderr.write("\ninterrupted\n")
+        sys.exit(130)
 
 
 if __name__ == "__main__":

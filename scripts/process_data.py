@@ -45,6 +45,7 @@ from typing import Annotated, Literal
 
 import numpy as np
 import tyro
+from rich.markup import escape
 from glob3r_ns.scripts.cli import (
     EXIT_ERROR,
     EXIT_LOW_REGISTRATION,
@@ -347,7 +348,7 @@ class ProcessGlob3r:
         """Process ``data`` into ``self.output_dir``; returns (PipelineResult, ExportResult, renamed)."""
         from glob3r_ns.image_io import ImageLoadError, find_images
         from glob3r_ns.pipeline import ReconstructionError, reconstruct
-        from glob3r_ns.rotation_only import handle_pure_rotation
+        from glob3r_ns.rotation_only import PureRotationError, handle_pure_rotation
 
         data, output_dir = Path(data), Path(self.output_dir)
         kind = check_inputs(
@@ -379,10 +380,13 @@ class ProcessGlob3r:
                     timings["downscale images"] = time.perf_counter() - t0
                 try:
                     result = reconstruct(image_dir, None, config, progress)
-                except (ImageLoadError, ReconstructionError) as err:
-                    where = data if kind == "images" else data.parent
-                    raise ProcessDataError(user_message(str(err), image_dir, where, renamed)) from err
-                result = handle_pure_rotation(result, self.rotation_only, "--rotation-only", CONSOLE)
+                    result = handle_pure_rotation(result, self.rotation_only, "--rotation-only", CONSOLE)
+                except (ImageLoadError, ReconstructionError, PureRotationError) as err:
+                    if kind == "video":
+                        message = str(err).replace(str(image_dir), f"the frames of {data}")
+                    else:
+                        message = user_message(str(err), image_dir, data, renamed)
+                    raise ProcessDataError(message) from err
                 timings.update(result.timings)
                 t0 = time.perf_counter()
                 export = export_reconstruction(
@@ -402,10 +406,12 @@ class ProcessGlob3r:
                 f"{data} to {output_dir / 'images'} before training[/yellow]"
             )
         export = dataclasses.replace(export, output_dir=output_dir)
-        self._summary(result, export, timings, time.perf_counter() - t_start)
+        self._summary(result, export, timings, time.perf_counter() - t_start, renamed)
         return result, export, renamed
 
-    def _summary(self, result, export, timings: dict[str, float], total_s: float) -> None:
+    def _summary(
+        self, result, export, timings: dict[str, float], total_s: float, renamed: dict[str, str]
+    ) -> None:
         rec = result.reconstruction
         n = len(rec.names)
         colour = "green" if rec.num_registered == n else "yellow"
@@ -416,9 +422,9 @@ class ProcessGlob3r:
             f"(full resolution); windows: {result.plan.mode} ({len(result.plan.windows)})"
         )
         if export.unregistered:
-            CONSOLE.print(
-                f"[yellow]Not registered (left out of transforms.json):[/yellow] {export.unregistered}"
-            )
+            original = {new: old for old, new in renamed.items()}
+            names = ", ".join(original.get(n, n) for n in export.unregistered)
+            CONSOLE.print(f"[yellow]Not registered (left out of transforms.json):[/yellow] {escape(names)}")
         CONSOLE.print(stage_time_table(timings, total_s))
         out = export.output_dir
         depth = ", depth/ + confidence/" if export.depth_dir is not None else ""
