@@ -88,14 +88,27 @@ def _track_pairs(recon: Reconstruction, min_shared: int, min_angle_deg: float, m
         j = int(np.flatnonzero(ok[i])[np.argmax(angles[i, ok[i]])])
         chosen[(min(i, j), max(i, j))] = angles[i, j]
     pairs = sorted(chosen, key=lambda ij: -chosen[ij])[:max_pairs]
+    used = np.unique(np.array(pairs, dtype=np.int64).reshape(-1))
+    obs = np.flatnonzero(keep & np.isin(tracks.image_ids, used))
+    x = np.zeros((tracks.image_ids.shape[0], 2))
+    x[obs] = _undistorted(recon, tracks.image_ids[obs], tracks.uv[obs])  # once per observation
     out = []
     for i, j in pairs:
-        oi, oj = (
-            np.flatnonzero(keep & (tracks.image_ids == i)),
-            np.flatnonzero(keep & (tracks.image_ids == j)),
-        )
+        oi, oj = obs[tracks.image_ids[obs] == i], obs[tracks.image_ids[obs] == j]
         _, ai, aj = np.intersect1d(tracks.point_ids[oi], tracks.point_ids[oj], return_indices=True)
-        out.append((int(i), int(j), tracks.uv[oi[ai]], tracks.uv[oj[aj]]))
+        out.append((int(i), int(j), x[oi[ai]], x[oj[aj]]))
+    return out
+
+
+def _undistorted(recon: Reconstruction, image_ids: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """(O, 2) undistorted pixel offsets from the principal point, ``f * (x, y)`` of each ray."""
+    out = np.zeros(uv.shape, dtype=np.float64)
+    cams = recon.camera_of_image[image_ids]
+    for c in np.unique(cams):
+        sel = cams == c
+        p = recon.cameras.params[c]
+        rays = pixels_to_rays(uv[sel], p)
+        out[sel] = rays[:, :2] / rays[:, 2:] * p[0]
     return out
 
 
@@ -134,7 +147,10 @@ def _image_pairs(recon: Reconstruction, images, min_angle_deg: float, max_pairs:
         knn = matcher.knnMatch(di, dj, k=2)
         good = [m[0] for m in knn if len(m) == 2 and m[0].distance < 0.75 * m[1].distance]
         if good:
-            out.append((int(i), j, ki[[m.queryIdx for m in good]], kj[[m.trainIdx for m in good]]))
+            uv_i, uv_j = ki[[m.queryIdx for m in good]], kj[[m.trainIdx for m in good]]
+            xi = _undistorted(recon, np.full(len(good), int(i)), uv_i)
+            xj = _undistorted(recon, np.full(len(good), j), uv_j)
+            out.append((int(i), j, xi, xj))
     return out
 
 
@@ -187,15 +203,11 @@ def check_pure_rotation(
     if len(pairs) < 3 and images is not None:  # too few points to tell (a rotation triangulates none)
         pairs = _image_pairs(recon, images, min_angle_deg, min(max_pairs, 5))
     tested, focals = 0, []
-    for i, j, uv_i, uv_j in pairs:
+    for i, j, xi, xj in pairs:  # undistorted pixels, centred on the principal point
         ci, cj = int(recon.camera_of_image[i]), int(recon.camera_of_image[j])
-        pi, pj = recon.cameras.params[ci], recon.cameras.params[cj]
-        if ci != cj or uv_i.shape[0] < min_shared:
+        pi = recon.cameras.params[ci]
+        if ci != cj or xi.shape[0] < min_shared:
             continue  # one focal per pair: the test assumes a shared camera
-        # undistorted pixels of the camera, centred on its principal point
-        ri, rj = pixels_to_rays(uv_i, pi), pixels_to_rays(uv_j, pj)
-        xi = ri[:, :2] / ri[:, 2:] * pi[0]
-        xj = rj[:, :2] / rj[:, 2:] * pj[0]
         H, mask = cv2.findHomography(xi, xj, cv2.RANSAC, inlier_px)
         tested += 1
         if H is None or mask is None or float(mask.mean()) < min_inlier_fraction:

@@ -45,7 +45,6 @@ from typing import Annotated, Literal
 
 import numpy as np
 import tyro
-from rich.markup import escape
 from glob3r_ns.scripts.cli import (
     EXIT_ERROR,
     EXIT_LOW_REGISTRATION,
@@ -55,6 +54,7 @@ from glob3r_ns.scripts.cli import (
     process_data_entrypoint,
 )
 from glob3r_ns.scripts.console import CONSOLE, make_progress, pose_error_table, stage_time_table
+from rich.markup import escape
 
 from glob3r_ns.export import copy_image_upright, export_reconstruction, write_downscales
 from glob3r_ns.output_dir import OutputDirError, OutputSession, check_output_dir
@@ -131,7 +131,9 @@ def check_inputs(
         check_output_dir(output_dir, "--output-dir", [("--data", data)], writes, allowed)
     except OutputDirError as err:
         if (output_dir / "images").exists() and _same(data, output_dir / "images"):
-            raise ProcessDataError(f"{err} (or add --skip-image-processing to reuse OUT/images as it is)") from err
+            raise ProcessDataError(
+                f"{err} (or add --skip-image-processing to reuse OUT/images as it is)"
+            ) from err
         raise
     if kind == "images":
         try:

@@ -47,6 +47,7 @@ _STALE_OUTPUTS = tuple(f"{d}_{2**k}" for d in ("images", "depths") for k in rang
 """Downscales an ns-process-data glob3r run may have left in the same folder: ours are removed
 (they would not match the new images/), anybody else's are kept."""
 
+
 @dataclass
 class Reconstruct:
     """Estimate camera poses, intrinsics and sparse points of a folder of images."""
@@ -213,7 +214,9 @@ def print_summary(result: PipelineResult, total_s: float, min_registered_fractio
 def cli_main(argv: Sequence[str]) -> int:
     """Parse ``argv`` (``reconstruct ...``) with tyro and run the command; the exit status."""
     tyro.extras.set_accent_color("bright_yellow")
-    cmd = tyro.extras.subcommand_cli_from_dict({"reconstruct": Reconstruct}, prog="glob3r-ns", args=list(argv))
+    cmd = tyro.extras.subcommand_cli_from_dict(
+        {"reconstruct": Reconstruct}, prog="glob3r-ns", args=list(argv)
+    )
     return cmd.main()
 
 

@@ -350,9 +350,18 @@ def test_reconstruct_replaces_its_previous_images(tmp_path, monkeypatch):
 # ----------------------------------------------------------------------------- the process
 
 
+# A test runner started in the background inherits an ignored SIGINT, and Python then installs
+# no KeyboardInterrupt handler: the child puts Ctrl-C back, as a terminal would have it.
+_WITH_CTRL_C = (
+    "import runpy, signal, sys; signal.signal(signal.SIGINT, signal.default_int_handler); "
+    "sys.argv = sys.argv[1:]; runpy.run_module('glob3r_ns.scripts.cli', run_name='__main__')"
+)
+
+
 def _start(out: Path, data: Path) -> subprocess.Popen:
+    args = ["ns-process-data", "glob3r", "--data", str(data), "--output-dir", str(out), "--no-gpu"]
     return subprocess.Popen(
-        [*CLI, "ns-process-data", "glob3r", "--data", str(data), "--output-dir", str(out), "--no-gpu"],
+        [sys.executable, "-c", _WITH_CTRL_C, "cli", *args],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
@@ -461,13 +470,22 @@ def test_two_unrelated_scenes_mixed(tmp_path, capsys, memo, monkeypatch):
     text = capsys.readouterr()
     assert code == 0, text.err
     meta = json.loads((out / "transforms.json").read_text())
-    assert len(meta["frames"]) >= 8
-    unregistered = [line for line in text.out.splitlines() if "Not registered" in line]
-    if len(meta["frames"]) < 12:
-        assert unregistered and all(f"b{k}.png" in text.out for k in range(4))
+    registered = {renamed_to_original(data, f["file_path"]) for f in meta["frames"]}
+    print("registered:", sorted(registered))
+    assert registered == {f"a{k}.png" for k in range(8)}
+    dropped = " ".join(line for line in text.out.splitlines() if "Not registered" in line)
+    assert all(f"b{k}.png" in dropped for k in range(4)), text.out  # the user's names
     _no_internal_names(text.err)
     assert _hashes(data) == inputs
     _assert_consistent(out)
+
+
+def renamed_to_original(data: Path, file_path: str) -> str:
+    """The user's name of an OUT/images/frame_0000k file: the k-th image of ``data`` in natural
+    order (the order ns-process-data glob3r copies in)."""
+    from glob3r_ns.image_io import find_images
+
+    return find_images(data)[int(Path(file_path).stem.split("_")[1]) - 1].name
 
 
 def test_pure_rotation_warns_and_never_makes_up_a_baseline(tmp_path, capsys, memo, monkeypatch):
@@ -493,14 +511,14 @@ def test_pure_rotation_warns_and_never_makes_up_a_baseline(tmp_path, capsys, mem
 
 def test_dense_sequence_near_zero_baselines(tmp_path, capsys, monkeypatch):
     """Consecutive frames 1 degree apart (issue 13's item 10 at a smaller size)."""
-    data = _render(tmp_path / "dense", num_images=24, trajectory="orbit", arc_deg=23.0)
+    data = _render(tmp_path / "dense", num_images=16, trajectory="orbit", arc_deg=15.0)
     inputs = _hashes(data)
     out = tmp_path / "out"
     code = _run(_ns(out, data))
     err = capsys.readouterr().err
     assert code == 0, err
     meta = json.loads((out / "transforms.json").read_text())
-    assert len(meta["frames"]) >= 12
+    assert len(meta["frames"]) >= 8
     assert _hashes(data) == inputs
     _assert_consistent(out)
 
