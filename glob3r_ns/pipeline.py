@@ -1,6 +1,7 @@
 """The only place that orders the stages (see DESIGN.md's data flow).
 
-images -> ImageSet -> windows -> frontend (per window) -> tracks -> view graph
+images -> ImageSet -> retrieval -> windows -> frontend (per window; then loop windows)
+       -> tracks -> view graph (+ loop edges)
        -> rotation averaging -> global positioning -> bundle adjustment (rounds)
        -> dense depth -> Reconstruction -> export
 
@@ -11,6 +12,7 @@ itself never prints).
 
 from __future__ import annotations
 
+import itertools
 import logging
 import resource
 import time
@@ -27,8 +29,16 @@ from glob3r_ns.depth import DepthAlignConfig, align_dense_depth
 from glob3r_ns.frontends import FrontendConfig, make_frontend
 from glob3r_ns.frontends.classical import ClassicalFrontendConfig
 from glob3r_ns.image_io import load_image_set
+from glob3r_ns.loops import LoopConfig, LoopReport, filter_loop_predictions
 from glob3r_ns.positioning import PositioningConfig, global_positioning
 from glob3r_ns.refinement import RefineConfig, RefineResult, refine
+from glob3r_ns.retrieval import (
+    RetrievalConfig,
+    calibrated_similarity,
+    global_descriptors,
+    rootsift_features,
+    similarity,
+)
 from glob3r_ns.rotation_averaging import RotationAveragingConfig, average_rotations
 from glob3r_ns.tracks import build_tracks
 from glob3r_ns.types import (
@@ -42,7 +52,7 @@ from glob3r_ns.types import (
     WindowPrediction,
 )
 from glob3r_ns.view_graph import build_view_graph, initial_rotations
-from glob3r_ns.windows import global_descriptors, plan_windows
+from glob3r_ns.windows import plan_loop_windows, plan_order, plan_windows
 
 __all__ = ["PipelineConfig", "PipelineResult", "ReconstructionError", "reconstruct", "run_pipeline"]
 
@@ -76,6 +86,13 @@ class PipelineConfig:
     intrinsics: tuple[float, ...] | None = None
     """Known intrinsics of the original images: f cx cy, fx fy cx cy, or fx fy cx cy k1 k2 p1 p2.
     When given they are held fixed; when absent they are estimated."""
+    max_exhaustive: int = 80
+    """Unordered sets of at most this many images get one exhaustive window ('auto' mode);
+    larger ones sequential windows over a retrieval pseudo-order, plus loop windows."""
+    retrieval: RetrievalConfig = field(default_factory=RetrievalConfig)
+    """Global descriptors (VLAD over the set's RootSIFT) for the pseudo-order and loops."""
+    loops: LoopConfig = field(default_factory=LoopConfig)
+    """Loop association over the keyframes of sequential plans."""
     frontend: FrontendConfig = field(default_factory=ClassicalFrontendConfig)
     """The frontend that turns each window into matches and relative poses."""
     rotation_averaging: RotationAveragingConfig = field(default_factory=RotationAveragingConfig)
@@ -114,6 +131,8 @@ class PipelineResult:
     peak_memory_mb: float
     dropped_images: list[str]
     export: object | None = None
+    loops: LoopReport | None = None
+    """Loop windows and loop pairs (None when loop association did not run)."""
 
     @property
     def mean_reprojection_error(self) -> float:
@@ -205,6 +224,15 @@ def _with_principal_point(ref: RefineResult, camera_of_image: np.ndarray, ba: BA
     return replace(ref, poses=res.poses, cameras=res.cameras, points=res.points, reprojection_error=error)
 
 
+def _local_descriptors(frontend, images: ImageSet) -> list[np.ndarray]:
+    """(K_i, 128) RootSIFT of every image for retrieval: the classical frontend's own features
+    (computed once, reused by its windows), else a small extraction of our own."""
+    feats = getattr(frontend, "features", None)
+    if callable(feats):
+        return [feats(images, i).desc.cpu().numpy() for i in range(len(images))]
+    return [rootsift_features(img) for img in images.images]
+
+
 def _with_shared_intrinsics(images: ImageSet, shared: bool) -> ImageSet:
     if shared:
         return images
@@ -223,17 +251,24 @@ def run_pipeline(
     stages = _Stages(progress)
     images = _with_shared_intrinsics(images, config.shared_intrinsics)
     n = len(images)
+    frontend = make_frontend(config.frontend)
+    sequential = config.window_mode == "sequential" or (
+        config.window_mode == "auto" and (images.ordered or n > config.max_exhaustive)
+    )
+    descriptors = None
+    if sequential and (not images.ordered or config.loops.enabled) and n > 1:
+        with stages.stage("retrieval"):
+            descriptors = global_descriptors(_local_descriptors(frontend, images), config.retrieval)
     with stages.stage("windows"):
-        descriptors = None if images.ordered else global_descriptors(images.images)
         plan = plan_windows(
             n,
             images.ordered,
             config.window_mode,
             config.window_size,
             config.window_stride,
-            descriptors=descriptors,
+            config.max_exhaustive,
+            descriptors=None if images.ordered else descriptors,
         )
-    frontend = make_frontend(config.frontend)
     predictions: list[WindowPrediction] = []
     keyframes: tuple[int, ...] = ()
     with stages.stage(f"frontend ({frontend.name})", total=len(plan.windows)) as advance:
@@ -242,6 +277,32 @@ def run_pipeline(
             predictions.append(pred)
             keyframes = tuple(sorted(set(keyframes) | set(pred.keyframes)))
             advance()
+    loop_report = None
+    if plan.mode == "sequential" and config.loops.enabled and descriptors is not None:
+        lc = config.loops
+        position = plan_order(plan, n)
+        gap = plan.size if lc.min_gap is None else lc.min_gap
+        in_order = sorted(keyframes, key=lambda k: position[k])
+        sim = calibrated_similarity(similarity(descriptors), list(itertools.pairwise(in_order)))
+        loop_windows = plan_loop_windows(
+            keyframes,
+            sim,
+            position,
+            lc.similarity_threshold,
+            gap,
+            lc.max_per_keyframe,
+            lc.neighbours,
+            first_index=len(plan.windows),
+        )
+        with stages.stage("loop windows", total=len(loop_windows)) as advance:
+            loop_preds = []
+            for window in loop_windows:
+                loop_preds.append(frontend.predict(images, window, keyframes))
+                advance()
+            loop_preds, loop_report = filter_loop_predictions(
+                predictions, loop_preds, position, gap, lc.max_cycle_error_deg
+            )
+        predictions += loop_preds
     with stages.stage("tracks"):
         tracks = build_tracks(predictions, n)
         matches = [m for p in predictions for m in p.matches]
@@ -296,7 +357,7 @@ def run_pipeline(
             recon = replace(recon, dense=align_dense_depth(recon, priors, config.depth))
     peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # KiB on Linux
     dropped = [images.names[i] for i in range(n) if not recon.poses.registered[i]]
-    return PipelineResult(recon, images, plan, stages.timings, peak_mb, dropped)
+    return PipelineResult(recon, images, plan, stages.timings, peak_mb, dropped, loops=loop_report)
 
 
 def load_images(image_dir: Path, config: PipelineConfig) -> ImageSet:

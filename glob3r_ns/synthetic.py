@@ -62,7 +62,14 @@ class SyntheticConfig:
     'random': unordered views scattered in front of the scene, looking at it; 'rotation': an
     ordered pan from one fixed centre (pure rotation, a degenerate case for SfM)."""
     arc_deg: float = 100.0
-    """Angle spanned by the 'orbit' arc, centred on the front of the scene."""
+    """Angle spanned by the 'orbit' arc, centred on the front of the scene. At 360 the orbit is
+    closed: the views are spaced 360 / num_images apart and the last one is followed by the
+    first (no duplicate view)."""
+    scene: Literal["front", "ring"] = "front"
+    """'front': objects before a back wall, made to be filmed from the front (the default demo);
+    'ring': objects around the centre inside four textured walls, so that a closed 360-degree
+    orbit (``arc_deg=360``) sees textured structure all around (loop closure with exact ground
+    truth)."""
     seed: int = 0
     """Seeds object layout, textures, 'random' camera placement and pixel noise."""
     noise: float = 0.0
@@ -314,8 +321,48 @@ def _build_scene(rng: np.random.Generator) -> list:
     return prims
 
 
+def _build_ring_scene(rng: np.random.Generator) -> list:
+    """Ground, four walls facing inwards (a 20 m square around the origin), and boxes and spheres
+    spread around the centre, jittered by ``rng``: textured from every azimuth."""
+    prims: list = []
+    ground_base = np.array([0.55, 0.50, 0.42], np.float32)
+    prims.append(
+        _Rect(
+            (-10, -10, 0), (1, 0, 0), (0, 1, 0), 20.0, 20.0, _noise_texture(rng, (20, 20), ground_base, 0.02)
+        )
+    )
+    # origin, u, v with normal u x v pointing to the centre; each wall 20 m wide, 6 m high
+    walls = [
+        ((-10, 10, 6), (1, 0, 0), (0, 0, -1)),  # y = +10, normal -y
+        ((10, -10, 6), (-1, 0, 0), (0, 0, -1)),  # y = -10, normal +y
+        ((10, 10, 6), (0, -1, 0), (0, 0, -1)),  # x = +10, normal -x
+        ((-10, -10, 6), (0, 1, 0), (0, 0, -1)),  # x = -10, normal +x
+    ]
+    for origin, u, v in walls:
+        base = (np.array([0.62, 0.58, 0.60]) + rng.uniform(-0.1, 0.1, 3)).astype(np.float32)
+        prims.append(_Rect(origin, u, v, 20.0, 6.0, _noise_texture(rng, (20, 6), base, 0.02)))
+    for k in range(6):
+        a = 2.0 * np.pi * k / 6 + rng.uniform(-0.3, 0.3)
+        r = rng.uniform(1.2, 2.6)
+        half = rng.uniform(0.3, 0.6, 3)
+        centre = (r * np.cos(a), r * np.sin(a), half[2])
+        base = rng.uniform(0.3, 0.8, 3).astype(np.float32)
+        fw = 2.0 * half.max() + 0.05
+        prims.append(_Box(centre, half, rng.uniform(0, np.pi), _noise_texture(rng, (6 * fw, fw), base)))
+    for k in range(3):
+        a = 2.0 * np.pi * (k + 0.5) / 3 + rng.uniform(-0.3, 0.3)
+        rad = rng.uniform(0.35, 0.55)
+        r = rng.uniform(0.6, 2.2)
+        base = rng.uniform(0.3, 0.8, 3).astype(np.float32)
+        prims.append(
+            _Sphere((r * np.cos(a), r * np.sin(a), rad), rad, _noise_texture(rng, (2 * rad, 2 * rad), base))
+        )
+    return prims
+
+
 _LIGHT = np.array([0.35, -0.55, 0.76]) / np.linalg.norm([0.35, -0.55, 0.76])
 _TARGET = np.array([0.0, 0.3, 0.6])  # what the cameras look at
+_RING_TARGET = np.array([0.0, 0.0, 0.6])  # the orbit's centre in the 'ring' scene
 
 
 @dataclass(frozen=True)
@@ -445,10 +492,12 @@ def _trajectory(config: SyntheticConfig, rng: np.random.Generator) -> tuple[np.n
     n = config.num_images
     Rs, ts = [], []
     if config.trajectory == "orbit":
-        az = np.radians(np.linspace(-config.arc_deg / 2, config.arc_deg / 2, n))
+        closed = config.arc_deg >= 360.0
+        az = np.radians(np.linspace(-config.arc_deg / 2, config.arc_deg / 2, n, endpoint=not closed))
+        target = _RING_TARGET if config.scene == "ring" else _TARGET
         for a in az:
-            c = _TARGET + np.array([6.0 * np.sin(a), -6.0 * np.cos(a), 2.2])
-            R, t = look_at(c, _TARGET)
+            c = target + np.array([6.0 * np.sin(a), -6.0 * np.cos(a), 2.2])
+            R, t = look_at(c, target)
             Rs.append(R), ts.append(t)
     elif config.trajectory == "walk":
         s = np.linspace(0.0, 1.0, n)
@@ -509,8 +558,10 @@ def render_scene(config: SyntheticConfig = SyntheticConfig()) -> SyntheticScene:
         raise ValueError(
             f"SyntheticConfig needs num_images >= 1, width and height >= 8 and supersample >= 1; got {config}"
         )
+    if config.scene not in ("front", "ring"):
+        raise ValueError(f"scene must be 'front' or 'ring', got {config.scene!r}")
     rng = np.random.default_rng(config.seed)
-    prims = _build_scene(rng)
+    prims = _build_ring_scene(rng) if config.scene == "ring" else _build_scene(rng)
     R, t = _trajectory(config, rng)
     w, h, ss = config.width, config.height, config.supersample
     f = 0.875 * w if config.focal is None else float(config.focal)

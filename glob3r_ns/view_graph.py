@@ -102,6 +102,7 @@ def rotation_cycle_filter(
     max_cycle_error_deg: float = 5.0,
     max_bad_fraction: float = 0.5,
     keep_connected: bool = True,
+    candidates: set[tuple[int, int]] | None = None,
 ) -> set[tuple[int, int]]:
     """Edges to drop because their rotation breaks most of the triangles they close.
 
@@ -114,6 +115,8 @@ def rotation_cycle_filter(
     original triangles. Edges on no triangle are never dropped (nothing to check them against),
     and with ``keep_connected`` neither is an edge whose removal would disconnect its two images
     (a doubtful connection is left to robust rotation averaging rather than losing the images).
+    candidates: when given, only these edges may be dropped (e.g. new loop edges judged against
+    an accepted sequential graph); the others still count in every triangle.
     Returns the dropped (a, b) keys.
     """
     keys = sorted(rotations)
@@ -128,6 +131,8 @@ def rotation_cycle_filter(
     alive_tri = np.ones(t.shape[0], dtype=bool)
     dropped: set[tuple[int, int]] = set()
     protected = np.zeros(len(keys), dtype=bool)
+    if candidates is not None:
+        protected = np.array([k not in candidates for k in keys], dtype=bool)
 
     for _ in range(2 * len(keys)):
         n = np.bincount(t[alive_tri].ravel(), minlength=len(keys)).astype(np.float64)
@@ -147,6 +152,8 @@ def rotation_cycle_filter(
     nb_all = np.bincount(t[bad].ravel(), minlength=len(keys))
     n_alive = np.bincount(t[alive_tri].ravel(), minlength=len(keys))
     for e in np.flatnonzero((n_all > 0) & (n_alive == 0) & (nb_all > max_bad_fraction * n_all)):
+        if candidates is not None and keys[int(e)] not in candidates:
+            continue
         if not (keep_connected and _disconnects(adj, dropped, keys[int(e)])):
             dropped.add(keys[int(e)])
     return dropped

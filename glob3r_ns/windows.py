@@ -7,10 +7,16 @@ Two plans:
 - ``exhaustive``: one window holding every image; the frontend matches every pair.
 
 Unordered sets larger than ``max_exhaustive`` get sequential windows over a *pseudo-order*: a
-greedy nearest-neighbour chain through global image descriptors (``global_descriptors``: a joint
-HSV colour histogram plus a coarse grey-level layout, both L2-normalised), starting from image 0
-and always stepping to the most similar image not yet visited. Without descriptors the index
-order is used.
+greedy nearest-neighbour chain through global image descriptors (``retrieval.global_descriptors``:
+VLAD over the set's own RootSIFT), starting from image 0 and always stepping to the most similar
+image not yet visited. Without descriptors the index order is used.
+
+Loop windows (``plan_loop_windows``, paper supplement "loop association"): after the sequential
+windows have chosen their keyframes, each pair of keyframes that are far apart in the plan's
+order but whose global descriptors are similar (cosine similarity at least a threshold, the
+paper's 0.5) gives one extra window holding both keyframes and their neighbouring keyframes, so
+that the frontend matches the two places like any window. Both functions are pure: descriptors
+and indices in, a plan out.
 
 The keyframe rule is the paper's coverage idea and is independent of the frontend: a frame
 becomes a keyframe when less than ``threshold`` of it is seen from the keyframes chosen so far.
@@ -20,12 +26,11 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 
-import cv2
 import numpy as np
 
 from glob3r_ns.types import Window, WindowPlan
 
-__all__ = ["global_descriptors", "plan_windows", "pseudo_order", "select_keyframes"]
+__all__ = ["plan_loop_windows", "plan_order", "plan_windows", "pseudo_order", "select_keyframes"]
 
 _MODES = ("auto", "sequential", "exhaustive")
 
@@ -59,27 +64,6 @@ def pseudo_order(descriptors: np.ndarray) -> list[int]:
     return order
 
 
-def global_descriptors(images: Sequence[np.ndarray], bins: int = 8, layout: int = 8) -> np.ndarray:
-    """(N, bins**3 + layout**2) L2-normalised global descriptors of (H, W, 3) uint8 RGB images.
-
-    A joint HSV colour histogram (square-rooted, Hellinger-style) concatenated with a
-    ``layout x layout`` zero-mean grey thumbnail; cheap and good enough to chain overlapping views.
-    """
-    out = []
-    for img in images:
-        small = cv2.resize(img, (128, 128), interpolation=cv2.INTER_AREA)
-        hsv = cv2.cvtColor(small, cv2.COLOR_RGB2HSV)
-        hist = cv2.calcHist([hsv], [0, 1, 2], None, [bins] * 3, [0, 180, 0, 256, 0, 256]).ravel()
-        hist = np.sqrt(hist / max(hist.sum(), 1.0))
-        grey = cv2.resize(cv2.cvtColor(small, cv2.COLOR_RGB2GRAY), (layout, layout), cv2.INTER_AREA)
-        grey = grey.astype(np.float64).ravel()
-        grey -= grey.mean()
-        grey /= max(np.linalg.norm(grey), 1e-9)
-        v = np.concatenate([hist, grey])
-        out.append(v / max(np.linalg.norm(v), 1e-12))
-    return np.asarray(out, dtype=np.float64)
-
-
 def plan_windows(
     num_images: int,
     ordered: bool,
@@ -95,8 +79,8 @@ def plan_windows(
     mode: "sequential", "exhaustive", or "auto" (sequential for ordered input; exhaustive for
         unordered input of at most ``max_exhaustive`` images, else sequential over a pseudo-order).
     size, stride: window length and shift (stride defaults to ``size // 2``).
-    descriptors: optional (N, D) global descriptors used for the pseudo-order of large unordered
-        sets (``global_descriptors``); without them the index order is used.
+    descriptors: optional (N, D) unit global descriptors used for the pseudo-order of large
+        unordered sets (``retrieval.global_descriptors``); without them the index order is used.
     Returns a ``WindowPlan``; ``plan.mode`` is the resolved mode ("sequential" or "exhaustive").
     """
     if mode not in _MODES:
@@ -119,6 +103,71 @@ def plan_windows(
         order = pseudo_order(descriptors)
     windows = [Window(k, frames) for k, frames in enumerate(_sliding(order, size, stride))]
     return WindowPlan("sequential", windows, size, stride)
+
+
+def plan_order(plan: WindowPlan, num_images: int) -> np.ndarray:
+    """(N,) position of each image in the order the plan's windows walk (first window first;
+    frames of no window get -1)."""
+    pos = np.full(num_images, -1, dtype=np.int64)
+    k = 0
+    for w in plan.windows:
+        for f in w.frames:
+            if pos[f] < 0:
+                pos[f] = k
+                k += 1
+    return pos
+
+
+def plan_loop_windows(
+    keyframes: Sequence[int],
+    similarity: np.ndarray,
+    position: np.ndarray,
+    threshold: float = 0.5,
+    min_gap: int = 20,
+    max_per_keyframe: int = 2,
+    neighbours: int = 1,
+    first_index: int = 0,
+) -> list[Window]:
+    """Extra windows joining similar keyframes that are far apart in the sequence.
+
+    keyframes: global indices of the sequential pass's keyframes.
+    similarity: (N, N) cosine similarity of the global descriptors of all N images.
+    position: (N,) position of each image in the sequence (``plan_order``).
+    A keyframe pair (a, b) is a candidate when ``similarity[a, b] >= threshold`` and the two
+    are more than ``min_gap`` positions apart (so no sequential window holds both); each
+    keyframe keeps its ``max_per_keyframe`` most similar candidates. A candidate whose two
+    keyframes both lie within ``neighbours`` keyframes of an already chosen pair's is covered by
+    that pair's window and skipped (most similar pairs are chosen first). Each window holds a
+    and b and up to ``neighbours`` keyframes on either side of each (in sequence order), so
+    that its cross pairs close triangles with the sequential pairs (what the outlier checks
+    need). Windows are numbered from ``first_index``, in order of decreasing similarity.
+    """
+    keys = sorted({int(k) for k in keyframes}, key=lambda k: position[k])
+    if len(keys) < 2:
+        return []
+    kf = np.asarray(keys)
+    S = np.asarray(similarity)[np.ix_(kf, kf)]
+    pos = np.asarray(position)[kf]
+    ok = (np.abs(pos[:, None] - pos[None, :]) > min_gap) & (S >= threshold)
+    candidates: list[tuple[float, int, int]] = []
+    for r in range(len(keys)):
+        cols = np.flatnonzero(ok[r])
+        for c in cols[np.argsort(-S[r, cols], kind="stable")][:max_per_keyframe]:
+            a, b = min(r, int(c)), max(r, int(c))
+            candidates.append((float(S[a, b]), a, b))
+    windows: list[Window] = []
+    picked: list[tuple[int, int]] = []
+
+    def side(r: int) -> range:
+        return range(max(0, r - neighbours), min(len(keys), r + neighbours + 1))
+
+    for _, a, b in sorted(set(candidates), key=lambda x: (-x[0], x[1], x[2])):
+        if any(abs(a - pa) <= neighbours and abs(b - pb) <= neighbours for pa, pb in picked):
+            continue
+        picked.append((a, b))
+        frames = sorted({keys[x] for x in side(a)} | {keys[x] for x in side(b)}, key=lambda k: position[k])
+        windows.append(Window(first_index + len(windows), tuple(frames)))
+    return windows
 
 
 def select_keyframes(
