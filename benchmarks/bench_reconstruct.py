@@ -27,7 +27,10 @@ SETS = {
     "fountain": ("strecha_fountain_p11_x4", "images"),
     "herzjesu": ("strecha_herz_jesus_p25_x4", "images"),
     "lego": ("nerf_synthetic_lego", "train"),
+    "kitti": ("kitti_short_straight", "images"),
+    "rpy": ("tum_fr1_rpy", "images"),
 }
+DEFAULT_SETS = ("tum", "fountain", "herzjesu", "lego")
 METHODS = ("ours", "colmap", "glomap")
 
 
@@ -47,6 +50,11 @@ def _worker(method: str, image_dir: Path) -> dict:
         names, poses = rec.names, rec.poses
         focal = (rec.cameras.params[rec.camera_of_image, 0] / res.images.scales).tolist()
         stages = res.timings
+        loops = (
+            None
+            if res.loops is None
+            else [res.loops.num_windows, len(res.loops.verified), len(res.loops.kept)]
+        )
     else:
         from glob3r_ns.evaluation.colmap_baseline import run_colmap
 
@@ -55,6 +63,7 @@ def _worker(method: str, image_dir: Path) -> dict:
         names, poses = r.names, r.poses
         focal = r.cameras.params[r.camera_of_image, 0].tolist()
         stages = r.timings
+        loops = None
     seconds = time.perf_counter() - t0
     return {
         "names": list(names),
@@ -65,6 +74,7 @@ def _worker(method: str, image_dir: Path) -> dict:
         "seconds": seconds,
         "stages": stages,
         "peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+        "loops": loops,
     }
 
 
@@ -82,7 +92,7 @@ def _run(method: str, image_dir: Path) -> dict:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--sets", nargs="+", default=list(SETS), choices=list(SETS))
+    ap.add_argument("--sets", nargs="+", default=list(DEFAULT_SETS), choices=list(SETS))
     ap.add_argument("--methods", nargs="+", default=list(METHODS), choices=list(METHODS))
     ap.add_argument("--worker", choices=METHODS, help=argparse.SUPPRESS)
     ap.add_argument("--image-dir", type=Path, help=argparse.SUPPRESS)
@@ -99,7 +109,7 @@ def main() -> None:
     if not DATA.is_dir():
         sys.exit(f"no data folder at {DATA}: this benchmark needs ../shared/data beside the repository")
     rows = []
-    header = f"{'set':<10}{'method':<8}{'reg':>7}{'AUC@30':>8}{'AUC@5':>7}{'RRA@1':>7}{'RTA@1':>7}{'focal%':>8}{'sec':>8}{'MB':>7}"
+    header = f"{'set':<10}{'method':<8}{'reg':>7}{'AUC@30':>8}{'AUC@5':>7}{'RRA@1':>7}{'RTA@1':>7}{'focal%':>8}{'sec':>8}{'MB':>7}  loops (windows/verified/kept)"
     print(header)
     print("-" * len(header))
     for key in args.sets:
@@ -115,6 +125,7 @@ def main() -> None:
                 "seconds": r["seconds"],
                 "peak_mb": r["peak_mb"],
                 "stages": r["stages"],
+                "loops": r.get("loops"),
                 **{
                     k: getattr(m, k)
                     for k in ("num_registered", "num_images", "auc30", "auc5", "rra1", "rta1", "focal_error")
@@ -123,7 +134,7 @@ def main() -> None:
             rows.append(row)
             print(
                 f"{key:<10}{method:<8}{m.num_registered:>3}/{m.num_images:<3}{m.auc30:>8.3f}{m.auc5:>7.3f}"
-                f"{m.rra1:>7.3f}{m.rta1:>7.3f}{100 * m.focal_error:>8.2f}{r['seconds']:>8.1f}{r['peak_mb']:>7.0f}",
+                f"{m.rra1:>7.3f}{m.rta1:>7.3f}{100 * m.focal_error:>8.2f}{r['seconds']:>8.1f}{r['peak_mb']:>7.0f}  {r.get('loops') or '-'}",
                 flush=True,
             )
     if args.json:

@@ -52,6 +52,7 @@ from glob3r_ns.types import (
     WindowPrediction,
 )
 from glob3r_ns.view_graph import build_view_graph, initial_rotations
+from glob3r_ns.window_cache import WindowCache
 from glob3r_ns.windows import plan_loop_windows, plan_order, plan_windows
 
 __all__ = ["PipelineConfig", "PipelineResult", "ReconstructionError", "reconstruct", "run_pipeline"]
@@ -114,6 +115,10 @@ class PipelineConfig:
     image side."""
     depth: DepthAlignConfig = field(default_factory=DepthAlignConfig)
     """Alignment of the frontend's dense depth to the reconstruction (when it has depth)."""
+    cache_dir: Path | None = None
+    """Keep each window's frontend output here and reuse it (``window_cache``): a killed run
+    started again with the same folder resumes after the last finished window; an entry is
+    used only when the window's images and the frontend options are unchanged."""
 
 
 @dataclass(frozen=True)
@@ -224,6 +229,24 @@ def _with_principal_point(ref: RefineResult, camera_of_image: np.ndarray, ba: BA
     return replace(ref, poses=res.poses, cameras=res.cameras, points=res.points, reprojection_error=error)
 
 
+def _predict(frontend, images: ImageSet, window, keyframes: tuple[int, ...], cache: WindowCache | None):
+    """``frontend.predict``, read from / written to ``cache`` when there is one (a frontend with
+    ``cache_state`` / ``restore_state`` also gets the state its finished windows added)."""
+    if cache is None:
+        return frontend.predict(images, window, keyframes)
+    restore, state = getattr(frontend, "restore_state", None), getattr(frontend, "cache_state", None)
+    got = cache.load(window, keyframes)
+    if got is not None:
+        pred, delta = got
+        if restore is not None and delta is not None:
+            restore(delta)
+            cache.mark_restored(delta)
+        return pred
+    pred = frontend.predict(images, window, keyframes)
+    cache.store(window, keyframes, pred, cache.state_delta(state() if state is not None else None))
+    return pred
+
+
 def _local_descriptors(frontend, images: ImageSet) -> list[np.ndarray]:
     """(K_i, 128) RootSIFT of every image for retrieval: the classical frontend's own features
     (computed once, reused by its windows), else a small extraction of our own."""
@@ -269,11 +292,14 @@ def run_pipeline(
             config.max_exhaustive,
             descriptors=None if images.ordered else descriptors,
         )
+    cache = None
+    if config.cache_dir is not None:
+        cache = WindowCache(Path(config.cache_dir), images, frontend.name, config.frontend)
     predictions: list[WindowPrediction] = []
     keyframes: tuple[int, ...] = ()
     with stages.stage(f"frontend ({frontend.name})", total=len(plan.windows)) as advance:
         for window in plan.windows:
-            pred = frontend.predict(images, window, keyframes)
+            pred = _predict(frontend, images, window, keyframes, cache)
             predictions.append(pred)
             keyframes = tuple(sorted(set(keyframes) | set(pred.keyframes)))
             advance()
@@ -297,7 +323,7 @@ def run_pipeline(
         with stages.stage("loop windows", total=len(loop_windows)) as advance:
             loop_preds = []
             for window in loop_windows:
-                loop_preds.append(frontend.predict(images, window, keyframes))
+                loop_preds.append(_predict(frontend, images, window, keyframes, cache))
                 advance()
             loop_preds, loop_report = filter_loop_predictions(
                 predictions, loop_preds, position, gap, lc.max_cycle_error_deg

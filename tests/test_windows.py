@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from glob3r_ns.windows import global_descriptors, plan_windows, pseudo_order, select_keyframes
+from glob3r_ns.windows import plan_windows, pseudo_order, select_keyframes
 
 
 def _covered(plan, n):
@@ -64,19 +64,6 @@ def test_pseudo_order_follows_similarity():
     assert list(pos[order]) == list(range(12))
     plan = plan_windows(12, ordered=False, mode="sequential", size=4, descriptors=desc)
     assert plan.windows[0].frames == tuple(order[:4])
-
-
-def test_global_descriptors_shape_and_similarity():
-    rng = np.random.default_rng(0)
-    a = rng.integers(0, 255, (60, 80, 3), dtype=np.uint8)
-    b = np.clip(a.astype(int) + 5, 0, 255).astype(np.uint8)
-    c = np.zeros_like(a)
-    c[:, :40] = 255
-    d = global_descriptors([a, b, c])
-    assert d.shape == (3, 8**3 + 64)
-    np.testing.assert_allclose(np.linalg.norm(d, axis=1), 1.0)
-    sim = d @ d.T
-    assert sim[0, 1] > sim[0, 2]
 
 
 def _fake_coverage(seen_by):

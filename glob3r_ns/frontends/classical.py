@@ -584,6 +584,17 @@ class ClassicalFrontend:
         hit = cells(uv[np.unique(np.concatenate(matched))])
         return float(hit.shape[0]) / float(total.shape[0])
 
+    # ---- resumable state (``window_cache``) ------------------------------------------------
+    def cache_state(self) -> dict[str, dict]:
+        """What later windows read from earlier ones (dicts that only grow): the verified pair
+        geometries (self-calibration, coverage) and the screening counts."""
+        return {"pairs": self._pairs, "screen": self._screen}
+
+    def restore_state(self, state: dict[str, dict]) -> None:
+        """Add entries of an earlier ``cache_state`` (a resumed run's finished windows)."""
+        self._pairs.update(state.get("pairs", {}))
+        self._screen.update(state.get("screen", {}))
+
     # ---- the protocol ---------------------------------------------------------------------
     def predict(
         self, images: ImageSet, window: Window, previous_keyframes: tuple[int, ...] = ()
