@@ -1,0 +1,165 @@
+"""Long sequences and loops: a closed synthetic orbit at several lengths, and tum_fr1_rpy.
+
+    .venv/bin/python benchmarks/bench_scale.py [--frames 100 400 800] [--size 320 240]
+        [--rpy] [--colmap] [--work /tmp/glob3r_scale]
+
+Synthetic: the 'ring' scene filmed by one closed 360-degree orbit of N frames (consecutive
+frames 360 / N degrees apart; the last frame is next to the first, so the loop must close).
+Rendered once per N into ``--work`` (reused by later runs), then reconstructed with default
+options in a fresh subprocess, so that time and peak RSS are per run. Reported: registered,
+AUC@30, the first-to-last-frame error (relative rotation and translation direction between
+frame 0 and frame N-1, in degrees: a seam shows here), seconds per frame, peak RSS, loops
+(windows / verified loop pairs / kept), and the growth ratio of the time per frame against
+the shortest run. ``--rpy`` adds ``../shared/data/tum_fr1_rpy`` (238 frames, many revisits),
+with COLMAP incremental on the same images in the same run when ``--colmap`` is given.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+
+
+def _render(folder: Path, n: int, width: int, height: int) -> Path:
+    from glob3r_ns.synthetic import SyntheticConfig, render_scene, write_scene
+
+    if not (folder / "transforms.json").exists():
+        cfg = SyntheticConfig(
+            num_images=n, width=width, height=height, arc_deg=360.0, scene="ring", supersample=1
+        )
+        write_scene(render_scene(cfg), folder)
+    return folder / "images"
+
+
+def _worker(method: str, image_dir: Path) -> dict:
+    import resource
+
+    import torch
+
+    torch.set_num_threads(2)
+    t0 = time.perf_counter()
+    loops = None
+    if method == "ours":
+        from glob3r_ns.pipeline import reconstruct
+
+        res = reconstruct(image_dir, None)
+        names, poses, stages = res.reconstruction.names, res.reconstruction.poses, res.timings
+        if res.loops is not None:
+            loops = [res.loops.num_windows, len(res.loops.verified), len(res.loops.kept)]
+    else:
+        from glob3r_ns.evaluation.colmap_baseline import run_colmap
+
+        with tempfile.TemporaryDirectory() as tmp:
+            r = run_colmap(image_dir, Path(tmp), "incremental")
+        names, poses, stages = r.names, r.poses, r.timings
+    return {
+        "names": list(names),
+        "R": poses.R.tolist(),
+        "t": poses.t.tolist(),
+        "registered": poses.registered.tolist(),
+        "seconds": time.perf_counter() - t0,
+        "stages": stages,
+        "peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+        "loops": loops,
+    }
+
+
+def _run(method: str, image_dir: Path) -> dict:
+    out = subprocess.run(
+        [sys.executable, __file__, "--worker", method, "--image-dir", str(image_dir)],
+        capture_output=True,
+        text=True,
+        check=False,
+    )
+    if out.returncode != 0:
+        raise RuntimeError(f"{method} on {image_dir} failed:\n{out.stderr[-3000:]}")
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def _score(r: dict, gt_path: Path) -> dict:
+    from glob3r_ns.evaluation.ground_truth import load_ground_truth
+    from glob3r_ns.evaluation.metrics import pairwise_errors, pose_metrics
+    from glob3r_ns.types import Poses
+
+    gt = load_ground_truth(gt_path)
+    poses = Poses(np.array(r["R"]), np.array(r["t"]), np.array(r["registered"], dtype=bool))
+    m = pose_metrics(r["names"], poses, gt)
+    e = pairwise_errors(r["names"], poses, gt)
+    last = int(np.flatnonzero((e.i == 0) & (e.j == len(gt) - 1))[0])
+    n = len(r["names"])
+    return {
+        "registered": f"{m.num_registered}/{m.num_images}",
+        "auc30": m.auc30,
+        "auc5": m.auc5,
+        "first_last_rot_deg": float(e.rotation_deg[last]),
+        "first_last_trans_deg": float(e.translation_deg[last]),
+        "sec_per_frame": r["seconds"] / n,
+        "seconds": r["seconds"],
+        "peak_mb": r["peak_mb"],
+        "loops": r["loops"],
+        "stages": r["stages"],
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--frames", nargs="*", type=int, default=[100, 400, 800])
+    ap.add_argument("--size", nargs=2, type=int, default=[320, 240], metavar=("W", "H"))
+    ap.add_argument("--rpy", action="store_true", help="also run ../shared/data/tum_fr1_rpy")
+    ap.add_argument("--colmap", action="store_true", help="run COLMAP incremental on tum_fr1_rpy too")
+    ap.add_argument("--work", type=Path, default=Path(tempfile.gettempdir()) / "glob3r_scale")
+    ap.add_argument("--json", type=Path, help="also write all rows to this JSON file")
+    ap.add_argument("--worker", choices=("ours", "colmap"), help=argparse.SUPPRESS)
+    ap.add_argument("--image-dir", type=Path, help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.worker:
+        print(json.dumps(_worker(args.worker, args.image_dir)))
+        return
+    w, h = args.size
+    header = (
+        f"{'run':<22}{'reg':>9}{'AUC@30':>8}{'AUC@5':>7}{'1st-last R/t deg':>18}"
+        f"{'s/frame':>9}{'MB':>7}  loops (windows/verified/kept)"
+    )
+    print(header)
+    print("-" * len(header))
+    rows = []
+
+    def show(name: str, row: dict) -> None:
+        rows.append({"run": name, **row})
+        fl = f"{row['first_last_rot_deg']:.2f}/{row['first_last_trans_deg']:.2f}"
+        print(
+            f"{name:<22}{row['registered']:>9}{row['auc30']:>8.3f}{row['auc5']:>7.3f}{fl:>18}"
+            f"{row['sec_per_frame']:>9.2f}{row['peak_mb']:>7.0f}  {row['loops'] or '-'}",
+            flush=True,
+        )
+
+    for n in args.frames:
+        folder = args.work / f"ring_{n}_{w}x{h}"
+        image_dir = _render(folder, n, w, h)
+        show(f"orbit {n}", _score(_run("ours", image_dir), folder / "transforms.json"))
+    synthetic = [r for r in rows if r["run"].startswith("orbit")]
+    if len(synthetic) > 1:
+        base = synthetic[0]
+        growth = [f"{r['run']}: {r['sec_per_frame'] / base['sec_per_frame']:.2f}" for r in synthetic[1:]]
+        print(f"time per frame against {base['run']} | " + " | ".join(growth))
+    if args.rpy:
+        folder = DATA / "tum_fr1_rpy"
+        if not folder.is_dir():
+            sys.exit(f"no {folder}: --rpy needs ../shared/data beside the repository")
+        for method in ("ours", "colmap") if args.colmap else ("ours",):
+            show(f"tum_fr1_rpy {method}", _score(_run(method, folder / "images"), folder / "transforms.json"))
+    if args.json:
+        args.json.write_text(json.dumps(rows, indent=1))
+
+
+if __name__ == "__main__":
+    main()
