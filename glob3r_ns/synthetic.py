@@ -2,7 +2,10 @@
 
 The scene (world frame: metres, z up, the ground is z = 0) is a bounded ground plane, a back
 wall at y = +4 facing the cameras (towards -y), and a few boxes (rotated about z) and spheres
-standing on the ground. Every surface carries its own texture, defined on the surface itself
+standing on the ground (``scene='front'``, the default, made for an arc in front of it). The
+'ring' scene instead spreads the objects around the origin inside four inward-facing walls, so
+that a closed 360-degree orbit (``arc_deg=360``) sees textured structure from every azimuth and
+loop closure can be measured with exact ground truth. Every surface carries its own texture, defined on the surface itself
 (multi-scale value noise plus random colour blobs, looked up from the 3-D hit point), so a
 surface point has the same colour in every view. Shading is Lambertian under one fixed
 directional light, which is view-independent, so brightness constancy holds exactly. Rays that

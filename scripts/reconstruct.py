@@ -10,7 +10,7 @@ import logging
 import sys
 import tempfile
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import tyro
@@ -39,12 +39,19 @@ class Reconstruct:
     """The embedded synthetic scene (used only without --images)."""
     verbose: bool = False
     """Log every stage's details."""
+    resume: bool = False
+    """Keep each finished window's frontend output in <output>/.glob3r_cache and reuse it, so a
+    killed run started again with the same command resumes after its last finished window
+    (entries of changed images or options are not used). Same as --pipeline.cache-dir."""
 
     def main(self) -> int:
         logging.basicConfig(level=logging.DEBUG if self.verbose else logging.WARNING, format="%(message)s")
         if self.images is None:
             return self._demo()
-        return 0 if run_and_report(self.images, self.output, self.pipeline) is not None else 1
+        config = self.pipeline
+        if self.resume and config.cache_dir is None:
+            config = replace(config, cache_dir=self.output / ".glob3r_cache")
+        return 0 if run_and_report(self.images, self.output, config) is not None else 1
 
     def _demo(self) -> int:
         from glob3r_ns.evaluation.ground_truth import load_ground_truth
@@ -95,6 +102,7 @@ def print_summary(result: PipelineResult, total_s: float) -> None:
         f"{rec.points.shape[0]} points, {rec.tracks.num_observations} observations, "
         f"mean reprojection error {result.mean_reprojection_error:.3f} px (working resolution); "
         f"windows: {result.plan.mode} ({len(result.plan.windows)})"
+        + (f"; loops: {len(result.loops.kept)} loop pairs kept" if result.loops and result.loops.kept else "")
     )
     if result.dropped_images:
         console.print(f"[yellow]Not registered:[/yellow] {', '.join(result.dropped_images)}")

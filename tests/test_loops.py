@@ -34,7 +34,9 @@ def test_plan_loop_windows_joins_similar_far_keyframes():
 
 def _pair(i, j, R_ji, inliers=50):
     one = np.zeros(1, dtype=np.int64)
-    return PairMatches(i, j, one, one, np.zeros((1, 2)), np.zeros((1, 2)), np.ones(1), R_ji, np.zeros(3), inliers)
+    return PairMatches(
+        i, j, one, one, np.zeros((1, 2)), np.zeros((1, 2)), np.ones(1), R_ji, np.zeros(3), inliers
+    )
 
 
 def _rel(R, a, b):
@@ -58,14 +60,18 @@ def test_loop_edges_close_a_drifting_loop():
     R_drift = np.stack([(step**k).as_matrix() @ R_true[k] for k in range(n)])
     seq_keys = [(k, k + d) for d in (1, 2) for k in range(n - d)]
     sequential = [
-        WindowPrediction(Window(0, tuple(range(n))), (), [_pair(a, b, _rel(R_drift, a, b)) for a, b in seq_keys])
+        WindowPrediction(
+            Window(0, tuple(range(n))), (), [_pair(a, b, _rel(R_drift, a, b)) for a, b in seq_keys]
+        )
     ]
     # loop window: views 38, 39 against 0, 1 (true geometry) plus one wrong pair (60 deg off)
     loop_keys = [(0, 38), (0, 39), (1, 38), (1, 39)]
     wrong = Rotation.from_euler("x", 60.0, degrees=True).as_matrix() @ _rel(R_true, 2, 37)
     loop_matches = [_pair(a, b, _rel(R_true, a, b)) for a, b in loop_keys] + [_pair(2, 37, wrong)]
     loops = [WindowPrediction(Window(1, (0, 1, 2, 37, 38, 39)), (), loop_matches)]
-    kept_preds, report = filter_loop_predictions(sequential, loops, np.arange(n), min_gap=20, max_cycle_error_deg=5.0)
+    kept_preds, report = filter_loop_predictions(
+        sequential, loops, np.arange(n), min_gap=20, max_cycle_error_deg=5.0
+    )
     assert report.verified == sorted(loop_keys + [(2, 37)])
     assert report.kept == sorted(loop_keys)  # the wrong pair closes no consistent triangle
 

@@ -58,7 +58,7 @@ def test_retrieval_finds_revisits_of_a_synthetic_orbit():
     # 14.4 deg with pixel noise (no image repeats another). A revisit is a lap-B view within
     # 5 deg of a lap-A view. Similarity is calibrated on lap A's consecutive views, like the
     # pipeline calibrates on consecutive keyframes.
-    base = dict(arc_deg=360.0, scene="ring", supersample=1, width=160, height=120)
+    base = {"arc_deg": 360.0, "scene": "ring", "supersample": 1, "width": 160, "height": 120}
     lap_a = render_scene(SyntheticConfig(num_images=24, **base))
     lap_b = render_scene(SyntheticConfig(num_images=25, noise=2.0, **base))
     az = np.r_[np.arange(24) * 15.0, np.arange(25) * 14.4]

@@ -229,3 +229,19 @@ def test_culled_cast_equals_brute_force_reference(k1):
         np.testing.assert_array_equal(np.isfinite(fast_t), np.isfinite(ref_t))
         np.testing.assert_allclose(fast_t, ref_t, rtol=1e-12, atol=0)
         np.testing.assert_allclose(fast_rgb, ref_rgb, rtol=0, atol=1e-9)
+
+
+def test_ring_scene_closed_orbit_sees_texture_all_around():
+
+    n = 8
+    cfg = SyntheticConfig(num_images=n, width=64, height=48, arc_deg=360.0, scene="ring", supersample=1)
+    scene = render_scene(cfg)
+    centres = scene.poses.centers
+    # closed orbit: equal steps of 45 deg, and the last view is one step before the first
+    steps = np.linalg.norm(np.diff(np.vstack([centres, centres[:1]]), axis=0), axis=1)
+    np.testing.assert_allclose(steps, steps[0], rtol=1e-9)
+    np.testing.assert_allclose(steps[0], 2 * 6.0 * np.sin(np.radians(22.5)), rtol=1e-9)
+    for depth in scene.depths:
+        assert np.mean(depth > 0) > 0.98  # walls all around: (almost) no sky in any view
+    with pytest.raises(ValueError, match="scene"):
+        render_scene(SyntheticConfig(num_images=2, scene="nowhere"))

@@ -33,6 +33,7 @@ _PREDICT = ClassicalFrontend.predict
 
 def _record_predict(monkeypatch, calls: list[int], kill_after: int | None = None):
     """Count frontend windows (their indices); raise after ``kill_after`` windows."""
+
     def predict(self, images, window, previous_keyframes=()):
         if kill_after is not None and len(calls) >= kill_after:
             raise _Killed("simulated kill")
