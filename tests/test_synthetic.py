@@ -232,7 +232,6 @@ def test_culled_cast_equals_brute_force_reference(k1):
 
 
 def test_ring_scene_closed_orbit_sees_texture_all_around():
-
     n = 8
     cfg = SyntheticConfig(num_images=n, width=64, height=48, arc_deg=360.0, scene="ring", supersample=1)
     scene = render_scene(cfg)
