@@ -52,7 +52,9 @@ def _worker(method: str, image_dir: Path) -> dict:
         from glob3r_ns.pipeline import reconstruct
 
         res = reconstruct(image_dir, None)
-        names, poses, stages = res.reconstruction.names, res.reconstruction.poses, res.timings
+        rec = res.reconstruction
+        names, poses, stages = rec.names, rec.poses, res.timings
+        focal = (rec.cameras.params[rec.camera_of_image, 0] / res.images.scales).tolist()
         if res.loops is not None:
             loops = [res.loops.num_windows, len(res.loops.verified), len(res.loops.kept)]
     else:
@@ -61,7 +63,9 @@ def _worker(method: str, image_dir: Path) -> dict:
         with tempfile.TemporaryDirectory() as tmp:
             r = run_colmap(image_dir, Path(tmp), "incremental")
         names, poses, stages = r.names, r.poses, r.timings
+        focal = r.cameras.params[r.camera_of_image, 0].tolist()
     return {
+        "focal": focal,
         "names": list(names),
         "R": poses.R.tolist(),
         "t": poses.t.tolist(),
@@ -92,7 +96,7 @@ def _score(r: dict, gt_path: Path) -> dict:
 
     gt = load_ground_truth(gt_path)
     poses = Poses(np.array(r["R"]), np.array(r["t"]), np.array(r["registered"], dtype=bool))
-    m = pose_metrics(r["names"], poses, gt)
+    m = pose_metrics(r["names"], poses, gt, focal_pred=np.array(r["focal"]))
     e = pairwise_errors(r["names"], poses, gt)
     last = int(np.flatnonzero((e.i == 0) & (e.j == len(gt) - 1))[0])
     n = len(r["names"])
@@ -100,6 +104,7 @@ def _score(r: dict, gt_path: Path) -> dict:
         "registered": f"{m.num_registered}/{m.num_images}",
         "auc30": m.auc30,
         "auc5": m.auc5,
+        "focal_error": m.focal_error,
         "first_last_rot_deg": float(e.rotation_deg[last]),
         "first_last_trans_deg": float(e.translation_deg[last]),
         "sec_per_frame": r["seconds"] / n,
@@ -127,7 +132,7 @@ def main() -> None:
     w, h = args.size
     header = (
         f"{'run':<22}{'reg':>9}{'AUC@30':>8}{'AUC@5':>7}{'1st-last R/t deg':>18}"
-        f"{'s/frame':>9}{'MB':>7}  loops (windows/verified/kept)"
+        f"{'focal%':>8}{'s/frame':>9}{'MB':>7}  loops (windows/verified/kept)"
     )
     print(header)
     print("-" * len(header))
@@ -138,7 +143,7 @@ def main() -> None:
         fl = f"{row['first_last_rot_deg']:.2f}/{row['first_last_trans_deg']:.2f}"
         print(
             f"{name:<22}{row['registered']:>9}{row['auc30']:>8.3f}{row['auc5']:>7.3f}{fl:>18}"
-            f"{row['sec_per_frame']:>9.2f}{row['peak_mb']:>7.0f}  {row['loops'] or '-'}",
+            f"{100 * row['focal_error']:>8.2f}{row['sec_per_frame']:>9.2f}{row['peak_mb']:>7.0f}  {row['loops'] or '-'}",
             flush=True,
         )
 
