@@ -40,7 +40,7 @@ def _render(folder: Path, n: int, width: int, height: int) -> Path:
     return folder / "images"
 
 
-def _worker(method: str, image_dir: Path) -> dict:
+def _worker(method: str, image_dir: Path, pose_graph_pass: bool = False) -> dict:
     import resource
 
     import torch
@@ -49,9 +49,11 @@ def _worker(method: str, image_dir: Path) -> dict:
     t0 = time.perf_counter()
     loops = None
     if method == "ours":
-        from glob3r_ns.pipeline import reconstruct
+        from glob3r_ns.loops import LoopConfig
+        from glob3r_ns.pipeline import PipelineConfig, reconstruct
 
-        res = reconstruct(image_dir, None)
+        cfg = PipelineConfig(loops=LoopConfig(pose_graph_pass=pose_graph_pass))
+        res = reconstruct(image_dir, None, cfg)
         rec = res.reconstruction
         names, poses, stages = rec.names, rec.poses, res.timings
         focal = (rec.cameras.params[rec.camera_of_image, 0] / res.images.scales).tolist()
@@ -77,9 +79,10 @@ def _worker(method: str, image_dir: Path) -> dict:
     }
 
 
-def _run(method: str, image_dir: Path) -> dict:
+def _run(method: str, image_dir: Path, pose_graph_pass: bool = False) -> dict:
+    extra = ["--pose-graph-pass"] if pose_graph_pass else []
     out = subprocess.run(
-        [sys.executable, __file__, "--worker", method, "--image-dir", str(image_dir)],
+        [sys.executable, __file__, "--worker", method, "--image-dir", str(image_dir), *extra],
         capture_output=True,
         text=True,
         check=False,
@@ -123,11 +126,12 @@ def main() -> None:
     ap.add_argument("--colmap", action="store_true", help="run COLMAP incremental on tum_fr1_rpy too")
     ap.add_argument("--work", type=Path, default=Path(tempfile.gettempdir()) / "glob3r_scale")
     ap.add_argument("--json", type=Path, help="also write all rows to this JSON file")
+    ap.add_argument("--pose-graph-pass", action="store_true", help="LoopConfig.pose_graph_pass on")
     ap.add_argument("--worker", choices=("ours", "colmap"), help=argparse.SUPPRESS)
     ap.add_argument("--image-dir", type=Path, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.worker:
-        print(json.dumps(_worker(args.worker, args.image_dir)))
+        print(json.dumps(_worker(args.worker, args.image_dir, args.pose_graph_pass)))
         return
     w, h = args.size
     header = (
@@ -150,7 +154,7 @@ def main() -> None:
     for n in args.frames:
         folder = args.work / f"ring_{n}_{w}x{h}"
         image_dir = _render(folder, n, w, h)
-        show(f"orbit {n}", _score(_run("ours", image_dir), folder / "transforms.json"))
+        show(f"orbit {n}", _score(_run("ours", image_dir, args.pose_graph_pass), folder / "transforms.json"))
     synthetic = [r for r in rows if r["run"].startswith("orbit")]
     if len(synthetic) > 1:
         base = synthetic[0]
@@ -161,7 +165,10 @@ def main() -> None:
         if not folder.is_dir():
             sys.exit(f"no {folder}: --rpy needs ../shared/data beside the repository")
         for method in ("ours", "colmap") if args.colmap else ("ours",):
-            show(f"tum_fr1_rpy {method}", _score(_run(method, folder / "images"), folder / "transforms.json"))
+            show(
+                f"tum_fr1_rpy {method}",
+                _score(_run(method, folder / "images", args.pose_graph_pass), folder / "transforms.json"),
+            )
     if args.json:
         args.json.write_text(json.dumps(rows, indent=1))
 

@@ -29,7 +29,7 @@ from glob3r_ns.depth import DepthAlignConfig, align_dense_depth
 from glob3r_ns.frontends import FrontendConfig, make_frontend
 from glob3r_ns.frontends.classical import ClassicalFrontendConfig
 from glob3r_ns.image_io import load_image_set
-from glob3r_ns.loops import LoopConfig, LoopReport, filter_loop_predictions
+from glob3r_ns.loops import LoopConfig, LoopReport, average_rotations_with_loops, filter_loop_predictions
 from glob3r_ns.positioning import PositioningConfig, global_positioning
 from glob3r_ns.refinement import RefineConfig, RefineResult, refine
 from glob3r_ns.retrieval import (
@@ -341,7 +341,10 @@ def run_pipeline(
         graph = build_view_graph(matches, tracks, n)
         init = initial_rotations(graph)
     with stages.stage("rotation averaging"):
-        rot = average_rotations(graph, init, config.rotation_averaging)
+        if loop_report is not None and loop_report.kept and config.loops.pose_graph_pass:
+            rot = average_rotations_with_loops(graph, set(loop_report.kept), config.rotation_averaging)
+        else:
+            rot = average_rotations(graph, init, config.rotation_averaging)
     cameras = _initial_cameras(images, predictions, config.camera_model)
     with stages.stage("global positioning"):
         pos = global_positioning(
