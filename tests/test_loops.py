@@ -86,3 +86,28 @@ def test_loop_edges_close_a_drifting_loop():
     closed = first_to_last_error(sequential + kept_preds, seq_keys + loop_keys)
     assert open_loop > 3.5
     assert closed < 0.5, closed
+
+
+def test_pose_graph_pass_closes_a_large_drift():
+    # 100 views 3.6 deg apart, 0.3 deg of drift per view (29.7 deg at the seam): the single
+    # robust pass treats the 9 loop edges as outliers; the pose-graph pass spreads the drift.
+    from glob3r_ns.loops import average_rotations_with_loops
+
+    n = 100
+    R_true = np.stack([Rotation.from_euler("y", 3.6 * k, degrees=True).as_matrix() for k in range(n)])
+    step = Rotation.from_rotvec(np.radians(0.3) * np.array([0.0, 1.0, 0.0]))
+    R_drift = np.stack([(step**k).as_matrix() @ R_true[k] for k in range(n)])
+    seq_keys = [(k, k + d) for d in range(1, 6) for k in range(n - d)]
+    loop_keys = [(a, b) for a in (0, 1, 2) for b in (97, 98, 99)]
+    matches = [_pair(a, b, _rel(R_drift, a, b)) for a, b in seq_keys]
+    matches += [_pair(a, b, _rel(R_true, a, b)) for a, b in loop_keys]
+    graph = build_view_graph(matches, _tracks(seq_keys + loop_keys), n)
+
+    def seam_error(R):
+        return np.degrees(Rotation.from_matrix(_rel(R, 0, n - 1) @ _rel(R_true, 0, n - 1).T).magnitude())
+
+    single = average_rotations(graph, initial_rotations(graph)).rotations
+    closed = average_rotations_with_loops(graph, set(loop_keys))
+    assert seam_error(single) > 25.0
+    assert seam_error(closed.rotations) < 3.0
+    assert closed.registered.all()
