@@ -75,9 +75,10 @@ def _worker(method: str, image_dir: Path) -> dict:
         focal = (rec.cameras.params[rec.camera_of_image, 0] / res.images.scales).tolist()
         stages = res.timings
         info["mode"] = res.plan.mode
-        for key in ("loops_found", "loops_used", "warnings"):
-            if hasattr(res, key):
-                info[key] = getattr(res, key)
+        if res.loops is not None:  # loop windows planned, long-range pairs verified, kept as edges
+            info["loops"] = [res.loops.num_windows, len(res.loops.verified), len(res.loops.kept)]
+        if getattr(res, "warnings", None):
+            info["warnings"] = list(res.warnings)
     else:
         from glob3r_ns.evaluation.colmap_baseline import run_colmap
 
@@ -145,7 +146,7 @@ def main() -> None:
     rows = []
     header = (
         f"{'set':<26}{'method':<16}{'mode':<11}{'reg':>8}{'AUC@30':>8}{'AUC@5':>7}{'RRA@1':>7}{'RTA@1':>7}"
-        f"{'focal%':>8}{'sec':>8}{'MB':>7}  loops"
+        f"{'focal%':>8}{'sec':>8}{'MB':>7}  loops (windows/verified/kept)"
     )
     print(header)
     print("-" * len(header), flush=True)
@@ -166,14 +167,14 @@ def main() -> None:
                 "seconds": r["seconds"],
                 "peak_mb": r["peak_mb"],
                 "stages": r["stages"],
-                **{k: r[k] for k in ("mode", "loops_found", "loops_used", "warnings") if k in r},
+                **{k: r[k] for k in ("mode", "loops", "warnings") if k in r},
                 **{
                     k: getattr(m, k)
                     for k in ("num_registered", "num_images", "auc30", "auc5", "rra1", "rta1", "focal_error")
                 },
             }
             rows.append(row)
-            loops = f"{r['loops_used']}/{r['loops_found']}" if "loops_found" in r else ""
+            loops = "/".join(map(str, r["loops"])) if "loops" in r else ""
             print(
                 f"{key:<26}{method:<16}{r.get('mode', ''):<11}{m.num_registered:>4}/{m.num_images:<3}"
                 f"{m.auc30:>8.3f}{m.auc5:>7.3f}{m.rra1:>7.3f}{m.rta1:>7.3f}{100 * m.focal_error:>8.2f}"

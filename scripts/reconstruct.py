@@ -12,7 +12,7 @@ import logging
 import tempfile
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import tyro
@@ -71,14 +71,19 @@ class Reconstruct:
     length from the homographies; never a made-up baseline."""
     verbose: bool = False
     """Log every stage's details."""
+    resume: bool = False
+    """Keep each finished window's frontend output in <output>/.glob3r_cache and reuse it, so a
+    killed run started again with the same command resumes after its last finished window
+    (entries of changed images or options are not used). Same as --pipeline.cache-dir."""
 
     def main(self) -> int:
         logging.basicConfig(level=logging.DEBUG if self.verbose else logging.WARNING, format="%(message)s")
         if self.images is None:
             return self._demo()
-        result = run_and_report(
-            self.images, self.output, self.pipeline, self.min_registered_fraction, self.rotation_only
-        )
+        config = self.pipeline
+        if self.resume and config.cache_dir is None:
+            config = replace(config, cache_dir=self.output / ".glob3r_cache")
+        result = run_and_report(self.images, self.output, config, self.min_registered_fraction, self.rotation_only)
         if result is None:
             return EXIT_ERROR
         return EXIT_OK if _enough_registered(result, self.min_registered_fraction) else EXIT_LOW_REGISTRATION
@@ -195,6 +200,7 @@ def print_summary(result: PipelineResult, total_s: float, min_registered_fractio
         f"{rec.points.shape[0]} points, {rec.tracks.num_observations} observations, "
         f"mean reprojection error {result.mean_reprojection_error:.3f} px (working resolution); "
         f"windows: {result.plan.mode} ({len(result.plan.windows)})"
+        + (f"; loops: {len(result.loops.kept)} loop pairs kept" if result.loops and result.loops.kept else "")
     )
     if result.dropped_images:
         console.print(f"[yellow]Not registered:[/yellow] {', '.join(result.dropped_images)}")
