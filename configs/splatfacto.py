@@ -1,0 +1,436 @@
+"""``glob3r-splatfacto``: nerfstudio 1.1.5's splatfacto on ``glob3r-data`` with depth supervision.
+
+What it adds to splatfacto (everything else, steps, learning rates, densification, is
+splatfacto's own config, copied at registration):
+
+- **Depth loss**: ``depth_loss_mult * sum(c |D - D*|) / sum(c)`` between the rendered expected
+  depth D (gsplat render mode "RGB+ED") and the exported depth D*, weighted by the exported
+  confidence c (``confidence/``, value / 65535; 1 where a depth map has no confidence map).
+  Pixels of zero confidence or without depth contribute nothing. Optional edge-aware
+  smoothness of the normals of the rendered depth (``normal_smoothness_mult``, 0 by default).
+- **Initialisation from the dense points**: ``OUT/dense_pc.ply`` when it exists (the MVS
+  output, in the coordinates of ``sparse_pc.ply``), else ``sparse_pc.ply`` as splatfacto does
+  (``--pipeline.datamanager.dataparser.init-points sparse`` forces the sparse points).
+- **Any device**: the rasteriser is ``glob3r_ns.splatting.rasterize``: gsplat's CUDA kernels on a
+  GPU, the plain-PyTorch reference on the CPU (small images only: tests, CPU benchmarks); the
+  model code is the same. Stock splatfacto 1.1.5 cannot run on a CPU (it calls ``.cuda()``).
+- **Offline**: LPIPS (torchmetrics, AlexNet weights) is NaN when its weights are not on disk,
+  as in ``glob3r-nerfacto``; nothing is downloaded when the model is built.
+
+Depth in the batch: ``batch["depth_image"]`` is (H, W, 2) = (z-depth in scene units, confidence).
+The two share one tensor because nerfstudio's full-image datamanager crops exactly that key to
+the undistorted image's region; ``Glob3rSplatDataset`` undistorts both maps with the image's
+own undistortion (nearest neighbour) before that crop, so depth pixels stay aligned with image
+pixels when the camera has distortion.
+"""
+
+from __future__ import annotations
+
+import copy
+import logging
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+import cv2
+import numpy as np
+import torch
+from glob3r_ns.configs.method_configs import LazyMethodSpecification, _lpips_offline, _retyped
+from glob3r_ns.dataparsers.glob3r_dataparser import Glob3rDataParser, Glob3rDataParserConfig, read_ascii_ply
+from nerfstudio.cameras.cameras import Cameras, CameraType
+from nerfstudio.data.datamanagers.full_images_datamanager import FullImageDatamanager
+from nerfstudio.data.dataparsers.base_dataparser import DataparserOutputs
+from nerfstudio.data.datasets.base_dataset import InputDataset
+from nerfstudio.data.utils.data_utils import get_depth_image_from_path
+from nerfstudio.engine.trainer import TrainerConfig
+from nerfstudio.models.splatfacto import RGB2SH, SplatfactoModel, SplatfactoModelConfig
+
+from glob3r_ns.export import CONFIDENCE_SCALE
+from glob3r_ns.splatting import confidence_weighted_depth_loss, normal_smoothness_loss, rasterize
+
+__all__ = [
+    "Glob3rSplatDataParser",
+    "Glob3rSplatDataParserConfig",
+    "Glob3rSplatDataset",
+    "Glob3rSplatfactoModel",
+    "Glob3rSplatfactoModelConfig",
+    "glob3r_splatfacto",
+    "read_ply_points",
+]
+
+logger = logging.getLogger(__name__)
+
+DENSE_PLY = "dense_pc.ply"
+
+
+# ----------------------------------------------------------------------------- points
+
+
+_PLY_TYPES = {
+    "float": "f4", "float32": "f4", "double": "f8", "float64": "f8",
+    "uchar": "u1", "uint8": "u1", "char": "i1", "int8": "i1", "ushort": "u2", "uint16": "u2",
+    "short": "i2", "int16": "i2", "uint": "u4", "uint32": "u4", "int": "i4", "int32": "i4",
+}  # fmt: skip
+
+
+def read_ply_points(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """(P, 3) float32 positions and (P, 3) uint8 colours (grey 128 when absent) of a PLY point
+    cloud, ASCII or binary little-endian, vertex properties x y z [red green blue] among others."""
+    path = Path(path)
+    with open(path, "rb") as f:
+        if f.readline().strip() != b"ply":
+            raise ValueError(f"{path} is not a PLY file")
+        fmt, count, props, in_vertex = "", 0, [], False
+        while True:
+            line = f.readline()
+            if not line:
+                raise ValueError(f"{path}: PLY header has no end_header")
+            words = line.decode("ascii", "replace").split()
+            if not words:
+                continue
+            if words[0] == "end_header":
+                break
+            if words[0] == "format":
+                fmt = words[1]
+            elif words[0] == "element":
+                in_vertex = words[1] == "vertex"
+                if in_vertex:
+                    count = int(words[2])
+            elif words[0] == "property" and in_vertex:
+                if words[1] == "list":
+                    raise ValueError(f"{path}: list properties in the vertex element are not supported")
+                props.append((words[2], _PLY_TYPES[words[1]]))
+        names = [p[0] for p in props]
+        if not {"x", "y", "z"}.issubset(names):
+            raise ValueError(f"{path}: vertices have no x, y, z")
+        if fmt == "ascii":
+            xyz, rgb = read_ascii_ply(path) if {"red", "green", "blue"}.issubset(names) else (None, None)
+            if xyz is not None and names[:6] == ["x", "y", "z", "red", "green", "blue"]:
+                return xyz, rgb
+            rows = np.loadtxt(f, dtype=np.float64, ndmin=2, max_rows=count) if count else np.zeros((0, len(names)))
+            data = {n: rows[:, k] for k, n in enumerate(names)}
+        elif fmt == "binary_little_endian":
+            dtype = np.dtype([(n, "<" + t) for n, t in props])
+            data = np.frombuffer(f.read(dtype.itemsize * count), dtype=dtype, count=count)
+        else:
+            raise ValueError(f"{path}: PLY format {fmt!r} is not supported (ascii or binary_little_endian)")
+    xyz = np.stack([data["x"], data["y"], data["z"]], -1).astype(np.float32)
+    if {"red", "green", "blue"}.issubset(names):
+        rgb = np.stack([data["red"], data["green"], data["blue"]], -1).astype(np.uint8)
+    else:
+        rgb = np.full((xyz.shape[0], 3), 128, np.uint8)
+    return xyz, rgb
+
+
+# ----------------------------------------------------------------------------- dataparser
+
+
+@dataclass
+class Glob3rSplatDataParserConfig(Glob3rDataParserConfig):
+    """glob3r-data whose seed points are the dense points (dense_pc.ply) when they exist."""
+
+    _target: type = field(default_factory=lambda: Glob3rSplatDataParser)
+    init_points: Literal["dense", "sparse"] = "dense"
+    """Seed the Gaussians with dense_pc.ply when it exists (else sparse_pc.ply), or always sparse."""
+    max_init_points: int | None = None
+    """Keep at most this many seed points (a fixed-seed random subset); None keeps all."""
+
+
+@dataclass
+class Glob3rSplatDataParser(Glob3rDataParser):
+    """``Glob3rDataParser`` plus dense seed points (see ``Glob3rSplatDataParserConfig``)."""
+
+    config: Glob3rSplatDataParserConfig
+
+    def _generate_dataparser_outputs(self, split: str = "train") -> DataparserOutputs:
+        out = super()._generate_dataparser_outputs(split)
+        cfg = self.config
+        data_dir = cfg.data.parent if cfg.data.suffix == ".json" else cfg.data
+        dense = data_dir / DENSE_PLY
+        if cfg.load_3D_points and cfg.init_points == "dense" and dense.is_file():
+            xyz, rgb = read_ply_points(dense)
+            if xyz.shape[0] > 0:
+                transforms = cfg.data if cfg.data.suffix == ".json" else data_dir / "transforms.json"
+                out.metadata["points3D_xyz"] = self._to_parser_frame(xyz, out, transforms)
+                out.metadata["points3D_rgb"] = torch.from_numpy(rgb)
+                out.metadata["points3D_source"] = DENSE_PLY
+        elif "points3D_xyz" in out.metadata:
+            out.metadata["points3D_source"] = "sparse_pc.ply"
+        if cfg.max_init_points is not None and "points3D_xyz" in out.metadata:
+            n = out.metadata["points3D_xyz"].shape[0]
+            if n > cfg.max_init_points:
+                keep = torch.from_numpy(np.random.default_rng(0).permutation(n)[: cfg.max_init_points])
+                out.metadata["points3D_xyz"] = out.metadata["points3D_xyz"][keep]
+                out.metadata["points3D_rgb"] = out.metadata["points3D_rgb"][keep]
+        return out
+
+    @staticmethod
+    def _to_parser_frame(xyz: np.ndarray, out: DataparserOutputs, transforms: Path) -> torch.Tensor:
+        """Points in transforms.json coordinates -> the parser's (oriented, centred, scaled) frame,
+        the transform the parent applies to sparse_pc.ply (``dataparser_transform`` less the
+        export's ``applied_transform``, then ``dataparser_scale``)."""
+        from nerfstudio.utils.io import load_from_json
+
+        meta = load_from_json(transforms)
+        applied = torch.eye(4)
+        if "applied_transform" in meta:
+            applied[:3] = torch.tensor(meta["applied_transform"], dtype=torch.float32)
+        full = torch.eye(4)
+        full[:3] = out.dataparser_transform.float()
+        transform = (full @ torch.linalg.inv(applied))[:3]
+        pts = torch.from_numpy(xyz)
+        pts = torch.cat([pts, torch.ones_like(pts[:, :1])], -1) @ transform.T
+        return pts * out.dataparser_scale
+
+
+# ----------------------------------------------------------------------------- dataset
+
+
+class Glob3rSplatDataset(InputDataset):
+    """Images plus ``depth_image`` (H, W, 2): z-depth in the parser's scene units (0 = none) and
+    its confidence in [0, 1], both undistorted like the image (see the module docstring)."""
+
+    exclude_batch_keys_from_device = InputDataset.exclude_batch_keys_from_device + ["depth_image"]
+
+    def __init__(self, dataparser_outputs: DataparserOutputs, scale_factor: float = 1.0):
+        super().__init__(dataparser_outputs, scale_factor)
+        self.depth_filenames = self.metadata.get("depth_filenames")
+        self.confidence_filenames = self.metadata.get("depth_confidence_filenames")
+        self.depth_unit_scale_factor = float(self.metadata.get("depth_unit_scale_factor", 1e-3))
+
+    def get_metadata(self, data: dict) -> dict:
+        if self.depth_filenames is None:
+            return {}
+        i = data["image_idx"]
+        camera = self._dataparser_outputs.cameras[i]
+        height, width = int(camera.height), int(camera.width)
+        scale = self.depth_unit_scale_factor * self._dataparser_outputs.dataparser_scale
+        depth = get_depth_image_from_path(self.depth_filenames[i], height, width, scale)[..., 0].numpy()
+        if self.confidence_filenames is not None:
+            raw = cv2.imread(str(self.confidence_filenames[i]), cv2.IMREAD_UNCHANGED)
+            if raw is None:
+                raise FileNotFoundError(f"Could not read confidence map {self.confidence_filenames[i]}")
+            conf = cv2.resize(raw.astype(np.float32) / CONFIDENCE_SCALE, (width, height), cv2.INTER_NEAREST)
+        else:
+            conf = (depth > 0).astype(np.float32)
+        packed = np.stack([depth, conf * (depth > 0)], -1).astype(np.float32)
+        packed = _undistort_like_image(packed, camera)
+        return {"depth_image": torch.from_numpy(packed)}
+
+
+def _undistort_like_image(maps: np.ndarray, camera: Cameras) -> np.ndarray:
+    """(H, W, C) maps resampled (nearest) onto the undistorted image nerfstudio's full-image
+    datamanager makes for ``camera`` (same OpenCV call and new camera matrix, before its crop)."""
+    params = camera.distortion_params
+    if params is None or torch.all(params == 0) or camera.camera_type.item() != CameraType.PERSPECTIVE.value:
+        return maps
+    d = params.numpy()
+    dist = np.array([d[0], d[1], d[4], d[5], d[2], d[3], 0, 0])  # OpenCV order, as nerfstudio's
+    K = camera.get_intrinsics_matrices().numpy().copy()
+    K[0, 2] -= 0.5
+    K[1, 2] -= 0.5
+    size = (maps.shape[1], maps.shape[0])
+    new_k, _ = cv2.getOptimalNewCameraMatrix(K, dist, size, 0)
+    map_x, map_y = cv2.initUndistortRectifyMap(K, dist, None, new_k, size, cv2.CV_32FC1)
+    return cv2.remap(maps, map_x, map_y, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+
+
+# ----------------------------------------------------------------------------- model
+
+
+@dataclass
+class Glob3rSplatfactoModelConfig(SplatfactoModelConfig):
+    """splatfacto plus the confidence-weighted depth loss, on any device, offline."""
+
+    _target: type = field(default_factory=lambda: Glob3rSplatfactoModel)
+    depth_loss_mult: float = 0.1
+    """Weight of the confidence-weighted L1 depth loss (0 = plain splatfacto)."""
+    min_depth_confidence: float = 0.0
+    """Pixels of confidence at or below this carry no depth loss."""
+    normal_smoothness_mult: float = 0.0
+    """Weight of the edge-aware smoothness of the rendered depth's normals (0 = off)."""
+    rasterizer: Literal["auto", "cuda", "reference"] = "auto"
+    """auto: gsplat's CUDA kernels on a GPU, the PyTorch reference on the CPU."""
+
+
+def _viewmat(camera_to_world: torch.Tensor) -> torch.Tensor:
+    """(C, 3, 4) nerfstudio camera-to-world (OpenGL axes) -> (C, 4, 4) gsplat world-to-camera
+    (OpenCV axes); splatfacto's ``get_viewmat`` without torch.compile."""
+    R = camera_to_world[:, :3, :3] * torch.tensor([1.0, -1.0, -1.0], device=camera_to_world.device)
+    T = camera_to_world[:, :3, 3:4]
+    R_inv = R.transpose(1, 2)
+    out = torch.zeros(R.shape[0], 4, 4, device=R.device, dtype=R.dtype)
+    out[:, 3, 3] = 1.0
+    out[:, :3, :3] = R_inv
+    out[:, :3, 3:4] = -torch.bmm(R_inv, T)
+    return out
+
+
+class Glob3rSplatfactoModel(SplatfactoModel):
+    """Splatfacto with depth supervision, device-agnostic (see the module docstring)."""
+
+    config: Glob3rSplatfactoModelConfig
+
+    def populate_modules(self) -> None:
+        # Splatfacto 1.1.5 puts seed colours on .cuda(): seed with positions only, set colours here.
+        colours = None
+        if self.seed_points is not None and not self.config.random_init and self.seed_points[1].shape[0] > 0:
+            colours = self.seed_points[1].float() / 255.0
+            self.seed_points = (self.seed_points[0], self.seed_points[1][:0])
+        with _lpips_offline():
+            super().populate_modules()
+        if colours is not None:
+            if self.config.sh_degree > 0:
+                dc = RGB2SH(colours)
+            else:
+                dc = torch.logit(colours, eps=1e-10)
+            self.gauss_params["features_dc"] = torch.nn.Parameter(dc)
+        self._warned_absgrad = False
+
+    def _backend(self) -> str:
+        if self.config.rasterizer != "auto":
+            return self.config.rasterizer
+        return "cuda" if self.means.is_cuda else "reference"
+
+    def get_outputs(self, camera: Cameras) -> dict[str, torch.Tensor | list]:
+        """Splatfacto 1.1.5's ``get_outputs`` with ``glob3r_ns.splatting.rasterize``, intrinsics on
+        the model's device, and the expected depth also in training when a depth term is on."""
+        if not isinstance(camera, Cameras):
+            raise TypeError("get_outputs needs a Cameras object")
+        if self.training:
+            if camera.shape[0] != 1:
+                raise ValueError("Only one camera at a time")
+            c2w = self.camera_optimizer.apply_to_camera(camera)
+        else:
+            c2w = camera.camera_to_worlds
+        crop_ids = None
+        if self.crop_box is not None and not self.training:
+            crop_ids = self.crop_box.within(self.means).squeeze()
+            if crop_ids.sum() == 0:
+                return self.get_empty_outputs(int(camera.width.item()), int(camera.height.item()), self.background_color)
+        sel = (lambda t: t[crop_ids]) if crop_ids is not None else (lambda t: t)
+        colors = torch.cat((sel(self.features_dc)[:, None, :], sel(self.features_rest)), dim=1)
+
+        scale_fac = self._get_downscale_factor()
+        camera.rescale_output_resolution(1 / scale_fac)
+        viewmat = _viewmat(c2w)
+        K = camera.get_intrinsics_matrices().to(self.device)
+        W, H = int(camera.width.item()), int(camera.height.item())
+        self.last_size = (H, W)
+        camera.rescale_output_resolution(scale_fac)
+
+        if self.config.rasterize_mode not in ("antialiased", "classic"):
+            raise ValueError(f"Unknown rasterize_mode {self.config.rasterize_mode!r}")
+        wants_depth = self.config.depth_loss_mult > 0 or self.config.normal_smoothness_mult > 0
+        render_mode = (
+            "RGB+ED" if (self.config.output_depth_during_training or wants_depth or not self.training) else "RGB"
+        )
+        if self.config.sh_degree > 0:
+            sh_degree = min(self.step // self.config.sh_degree_interval, self.config.sh_degree)
+        else:
+            colors = torch.sigmoid(colors).squeeze(1)
+            sh_degree = None
+
+        backend = self._backend()
+        if backend == "reference" and self.strategy.absgrad:
+            if not self._warned_absgrad:
+                logger.warning("The reference rasteriser has no absgrad: densification uses the plain 2D gradient")
+                self._warned_absgrad = True
+            self.strategy.absgrad = False
+        render, alpha, self.info = rasterize(
+            sel(self.means),
+            sel(self.quats),
+            torch.exp(sel(self.scales)),
+            torch.sigmoid(sel(self.opacities)).squeeze(-1),
+            colors,
+            viewmat,
+            K,
+            W,
+            H,
+            sh_degree=sh_degree,
+            render_mode=render_mode,
+            rasterize_mode=self.config.rasterize_mode,
+            absgrad=self.strategy.absgrad,
+            backend=backend,
+        )
+        if self.training:
+            self.strategy.step_pre_backward(self.gauss_params, self.optimizers, self.strategy_state, self.step, self.info)
+        background = self._get_background_color()
+        rgb = torch.clamp(render[..., :3] + (1 - alpha) * background, 0.0, 1.0)
+        if self.config.use_bilateral_grid and self.training and (camera.metadata or {}).get("cam_idx") is not None:
+            rgb = self._apply_bilateral_grid(rgb, camera.metadata["cam_idx"], H, W)
+        out = {"rgb": rgb.squeeze(0), "accumulation": alpha.squeeze(0), "background": background}
+        if render_mode == "RGB+ED":
+            expected = render[..., 3:4]
+            out["expected_depth"] = expected.squeeze(0)  # raw, for the losses
+            out["depth"] = torch.where(alpha > 0, expected, expected.detach().max()).squeeze(0)
+            out["intrinsics"] = K[0]
+        else:
+            out["depth"] = None
+        if background.shape[0] == 3 and not self.training:
+            out["background"] = background.expand(H, W, 3)
+        return out
+
+    def _depth_target(self, batch: dict, shape: tuple[int, int]) -> tuple[torch.Tensor, torch.Tensor]:
+        """(depth, confidence), each (H, W, 1) at the rendered size (nearest-neighbour downscale)."""
+        if "depth_image" not in batch:
+            raise ValueError(
+                "glob3r-splatfacto's depth loss needs depth maps: run ns-process-data glob3r with depth "
+                "(depth/ and confidence/ in OUT), or pass --pipeline.model.depth-loss-mult 0"
+            )
+        packed = batch["depth_image"].to(self.device)
+        d = self._get_downscale_factor()
+        if d > 1:
+            packed = packed[d // 2 :: d, d // 2 :: d]
+        packed = packed[: shape[0], : shape[1]]
+        if packed.shape[:2] != shape:
+            raise ValueError(f"Depth map {tuple(packed.shape[:2])} does not match the render {shape}")
+        return packed[..., :1], packed[..., 1:2]
+
+    def get_loss_dict(self, outputs, batch, metrics_dict=None) -> dict[str, torch.Tensor]:
+        loss_dict = super().get_loss_dict(outputs, batch, metrics_dict)
+        if self.training and self.config.depth_loss_mult > 0:
+            target, conf = self._depth_target(batch, tuple(outputs["expected_depth"].shape[:2]))
+            loss = confidence_weighted_depth_loss(outputs["expected_depth"], target, conf, self.config.min_depth_confidence)
+            loss_dict["depth_loss"] = self.config.depth_loss_mult * loss
+        if self.training and self.config.normal_smoothness_mult > 0:
+            image = self.get_gt_img(batch["image"])[..., :3]
+            loss_dict["normal_smoothness"] = self.config.normal_smoothness_mult * normal_smoothness_loss(
+                outputs["expected_depth"], outputs["intrinsics"], image
+            )
+        return loss_dict
+
+    def get_metrics_dict(self, outputs, batch) -> dict[str, torch.Tensor]:
+        metrics = super().get_metrics_dict(outputs, batch)
+        if outputs.get("expected_depth") is not None and "depth_image" in batch:
+            target, conf = self._depth_target(batch, tuple(outputs["expected_depth"].shape[:2]))
+            with torch.no_grad():
+                metrics["depth_error"] = confidence_weighted_depth_loss(
+                    outputs["expected_depth"], target, conf, self.config.min_depth_confidence
+                )
+        return metrics
+
+    def get_image_metrics_and_images(self, outputs, batch):
+        batch = {k: v for k, v in batch.items() if k != "depth_image"}
+        return super().get_image_metrics_and_images(outputs, batch)
+
+
+# ----------------------------------------------------------------------------- registration
+
+
+def _build_splatfacto() -> TrainerConfig:
+    from nerfstudio.configs.method_configs import method_configs
+
+    cfg = copy.deepcopy(method_configs["splatfacto"])
+    cfg.method_name = "glob3r-splatfacto"
+    cfg.pipeline.datamanager._target = FullImageDatamanager[Glob3rSplatDataset]
+    cfg.pipeline.datamanager.dataparser = Glob3rSplatDataParserConfig()
+    cfg.pipeline.model = _retyped(cfg.pipeline.model, Glob3rSplatfactoModelConfig)
+    return cfg
+
+
+glob3r_splatfacto = LazyMethodSpecification(
+    _build_splatfacto,
+    "splatfacto on glob3r-data with a confidence-weighted depth loss, seeded from dense_pc.ply; "
+    "CUDA or (small sizes) CPU; works offline (LPIPS NaN without its weights)",
+)

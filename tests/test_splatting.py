@@ -1,0 +1,232 @@
+"""glob3r-splatfacto: the reference rasteriser against analytic renders, the confidence-weighted
+depth loss, dense seeding, and a few CPU training steps on an exported synthetic scene."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from glob3r_ns.splatting import (
+    confidence_weighted_depth_loss,
+    normal_smoothness_loss,
+    rasterize,
+    rasterize_reference,
+)
+
+K = torch.tensor([[[50.0, 0.0, 16.0], [0.0, 50.0, 12.0], [0.0, 0.0, 1.0]]])
+VIEW = torch.eye(4)[None]
+
+
+def _gaussians(means, scale, opacity, rgb):
+    n = len(means)
+    return {
+        "means": torch.tensor(means, dtype=torch.float32),
+        "quats": torch.tensor([[1.0, 0.0, 0.0, 0.0]] * n),
+        "scales": torch.full((n, 3), float(scale)),
+        "opacities": torch.tensor(opacity, dtype=torch.float32),
+        "colors": torch.tensor(rgb, dtype=torch.float32),
+    }
+
+
+def _render(g, **kw):
+    return rasterize_reference(
+        g["means"], g["quats"], g["scales"], g["opacities"], g["colors"], VIEW, K, 32, 24, **kw
+    )
+
+
+def test_single_gaussian_matches_the_analytic_splat():
+    # centre on the pixel (16, 12) centre; isotropic sigma 0.04 m at z = 2 -> 1 px, +0.3 px^2 blur
+    g = _gaussians([[0.5 / 50 * 2, 0.5 / 50 * 2, 2.0]], 0.04, [0.8], [[0.2, 0.4, 0.6]])
+    render, alpha, meta = _render(g, render_mode="RGB+ED")
+    assert render.shape == (1, 24, 32, 4) and alpha.shape == (1, 24, 32, 1)
+    var = (50 * 0.04 / 2.0) ** 2 + 0.3
+    for du, dv in [(0, 0), (1, 0), (2, 1)]:
+        expected = 0.8 * math.exp(-0.5 * (du * du + dv * dv) / var)
+        # rel 1e-3: the perspective Jacobian makes the footprint very slightly anisotropic off-axis
+        assert alpha[0, 12 + dv, 16 + du, 0].item() == pytest.approx(expected, rel=1e-3)
+        assert render[0, 12 + dv, 16 + du, :3].tolist() == pytest.approx([c * expected for c in (0.2, 0.4, 0.6)], rel=1e-3)
+    # expected depth = z wherever the Gaussian contributes; nothing where it is below 1/255
+    seen = alpha[0, ..., 0] > 0
+    assert torch.allclose(render[0, ..., 3][seen], torch.tensor(2.0), atol=1e-5)
+    assert alpha[0, 0, 0, 0].item() == 0.0
+    assert meta["radii"].shape == (1, 1) and meta["means2d"].shape == (1, 1, 2)
+
+
+def test_front_to_back_compositing_and_expected_depth():
+    # two Gaussians on one pixel: the nearer one (listed second) is composited first
+    c = [0.5 / 50 * 2, 0.5 / 50 * 2]
+    g = _gaussians([[c[0] * 2, c[1] * 2, 4.0], [c[0], c[1], 2.0]], 0.001, [0.9, 0.6], [[1.0, 0, 0], [0, 0, 1.0]])
+    render, alpha, _ = _render(g, render_mode="RGB+ED")
+    # on-centre alphas (the 2D blur 0.3 px^2 dominates tiny Gaussians; the pixel is on both centres)
+    a_near, a_far = 0.6, 0.9
+    w_near, w_far = a_near, (1 - a_near) * a_far
+    px = render[0, 12, 16]
+    assert alpha[0, 12, 16, 0].item() == pytest.approx(w_near + w_far, rel=1e-4)
+    assert px[:3].tolist() == pytest.approx([w_far, 0.0, w_near], rel=1e-4, abs=1e-6)
+    assert px[3].item() == pytest.approx((w_near * 2.0 + w_far * 4.0) / (w_near + w_far), rel=1e-4)
+
+
+def test_reference_gradients_fit_a_depth():
+    torch.manual_seed(0)
+    g = _gaussians(
+        [[x, y, 3.0] for x in np.linspace(-0.8, 0.8, 6) for y in np.linspace(-0.6, 0.6, 5)], 0.15, [0.9] * 30, [[0.5] * 3] * 30
+    )
+    means = g["means"].clone().requires_grad_(True)
+    target = torch.full((24, 32, 1), 2.5)
+    conf = torch.ones_like(target)
+    opt = torch.optim.Adam([means], lr=0.02)
+    errors = []
+    for _ in range(25):
+        render, alpha, _ = rasterize_reference(
+            means, g["quats"], g["scales"], g["opacities"], g["colors"], VIEW, K, 32, 24, render_mode="ED"
+        )
+        loss = confidence_weighted_depth_loss(render[0], target, conf * (alpha[0] > 0.5))
+        errors.append(loss.item())
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert errors[0] > 0.4 and errors[-1] < 0.2 * errors[0]
+
+
+def test_depth_loss_ignores_zero_confidence_pixels():
+    torch.manual_seed(1)
+    depth = torch.rand(8, 10, 1, requires_grad=True)
+    target = torch.rand(8, 10, 1) + 1.0
+    conf = torch.rand(8, 10, 1)
+    conf[:4] = 0.0
+    target[0, 0] = 0.0  # no depth: ignored even with confidence
+    conf[0, 0] = 1.0
+    loss = confidence_weighted_depth_loss(depth, target, conf)
+    loss.backward()
+    # zero-confidence pixels: no gradient, and any target there leaves the loss unchanged
+    assert torch.all(depth.grad[:4] == 0) and torch.all(depth.grad[4:] != 0)
+    changed = torch.where(conf == 0, torch.full_like(target, 100.0), target)
+    assert confidence_weighted_depth_loss(depth, changed, conf).item() == pytest.approx(loss.item(), rel=1e-6)
+    # the value is the confidence-weighted mean of |residual| over the supervised pixels
+    w = conf[4:]
+    expected = (w * (depth[4:] - target[4:]).abs()).sum() / w.sum()
+    assert loss.item() == pytest.approx(expected.item(), rel=1e-5)
+    assert confidence_weighted_depth_loss(depth, target, torch.zeros_like(conf)).item() == 0.0
+
+
+def test_normal_smoothness_is_zero_on_a_plane_and_positive_on_a_crease():
+    H, W = 20, 24
+    ys, xs = torch.meshgrid(torch.arange(H) + 0.5, torch.arange(W) + 0.5, indexing="ij")
+    Kc = K[0]
+    # plane n . X = d seen by the camera: z = d / (n . ray)
+    n, d = torch.tensor([0.2, -0.1, 1.0]), 3.0
+    rays = torch.stack([(xs - Kc[0, 2]) / Kc[0, 0], (ys - Kc[1, 2]) / Kc[1, 1], torch.ones_like(xs)], -1)
+    plane = (d / (rays @ n))[..., None]
+    assert normal_smoothness_loss(plane, Kc).item() < 1e-5
+    crease = torch.where(xs[..., None] < W / 2, plane, plane + 0.05 * (xs[..., None] - W / 2))
+    assert normal_smoothness_loss(crease, Kc).item() > 1e-4
+
+
+@pytest.mark.cuda
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_cuda_rasteriser_matches_the_reference():
+    torch.manual_seed(0)
+    n = 200
+    means = torch.randn(n, 3) * 0.3 + torch.tensor([0.0, 0.0, 3.0])
+    quats, scales = torch.randn(n, 4), torch.rand(n, 3) * 0.05 + 0.01
+    opac, sh = torch.rand(n) * 0.8 + 0.1, torch.randn(n, 4, 3) * 0.3
+    args = (means, quats, scales, opac, sh, VIEW, K)
+    cuda = [a.cuda() for a in args]
+    r_ref, a_ref, _ = rasterize(*args, 32, 24, sh_degree=1, render_mode="RGB+ED", backend="reference")
+    r_cu, a_cu, _ = rasterize(*cuda, 32, 24, sh_degree=1, render_mode="RGB+ED", backend="auto")
+    assert torch.allclose(a_cu.cpu(), a_ref, atol=1e-3)
+    assert torch.allclose(r_cu.cpu()[..., :3], r_ref[..., :3], atol=1e-3)
+    seen = a_ref > 0.5
+    assert torch.allclose(r_cu.cpu()[..., 3:][seen], r_ref[..., 3:][seen], rtol=1e-3)
+
+
+# ----------------------------------------------------------------------------- nerfstudio method
+
+
+@pytest.fixture(scope="module")
+def synthetic_out(tmp_path_factory):
+    from glob3r_ns.evaluation.splat import export_synthetic
+    from glob3r_ns.synthetic import SyntheticConfig, render_scene
+
+    scene = render_scene(SyntheticConfig(num_images=5, width=40, height=32, seed=3, supersample=1, k1=-0.05))
+    out = tmp_path_factory.mktemp("splat") / "out"
+    return export_synthetic(scene, out, num_points=60, dense_points=400), scene
+
+
+def test_dataparser_seeds_from_dense_points_in_the_sparse_points_frame(synthetic_out):
+    from glob3r_ns.configs.splatfacto import (
+        Glob3rSplatDataParser,
+        Glob3rSplatDataParserConfig,
+        read_ply_points,
+    )
+
+    out, _ = synthetic_out
+    dense = Glob3rSplatDataParserConfig(data=out).setup().get_dataparser_outputs("train")
+    sparse = Glob3rSplatDataParserConfig(data=out, init_points="sparse").setup().get_dataparser_outputs("train")
+    assert dense.metadata["points3D_source"] == "dense_pc.ply"
+    assert sparse.metadata["points3D_source"] == "sparse_pc.ply"
+    assert dense.metadata["points3D_xyz"].shape[0] == read_ply_points(out / "dense_pc.ply")[0].shape[0]
+    # the dense transform applied to sparse_pc.ply reproduces the parent's sparse seed points
+    xyz, _ = read_ply_points(out / "sparse_pc.ply")
+    again = Glob3rSplatDataParser._to_parser_frame(xyz, sparse, out / "transforms.json")
+    assert torch.allclose(again, sparse.metadata["points3D_xyz"], atol=1e-5)
+    capped = Glob3rSplatDataParserConfig(data=out, max_init_points=50).setup().get_dataparser_outputs("train")
+    assert capped.metadata["points3D_xyz"].shape[0] == 50
+
+
+def test_depth_maps_are_undistorted_like_the_image():
+    from glob3r_ns.configs.splatfacto import _undistort_like_image
+    from nerfstudio.cameras.cameras import Cameras, CameraType
+    from nerfstudio.data.datamanagers.full_images_datamanager import _undistort_image
+
+    W, H = 96, 72
+    cam = Cameras(
+        camera_to_worlds=torch.eye(4)[None, :3], fx=80.0, fy=80.0, cx=48.0, cy=36.0, width=W, height=H,
+        distortion_params=torch.tensor([[-0.3, 0.0, 0.0, 0.0, 0.0, 0.0]]), camera_type=CameraType.PERSPECTIVE,
+    )[0]
+    ys, xs = np.mgrid[0:H, 0:W].astype(np.float32)
+    coords = np.stack([xs, ys], -1)  # each pixel holds its own coordinates: errors read in pixels
+    K_np = cam.get_intrinsics_matrices().numpy()
+    # nerfstudio undistorts the image (bilinear) and crops; the depth maps must land on it
+    data = {"depth_image": torch.from_numpy(_undistort_like_image(coords, cam))}
+    _, image, _ = _undistort_image(cam, cam.distortion_params.numpy(), data, coords.copy(), K_np.copy())
+    mine = data["depth_image"].numpy()
+    assert mine.shape == image.shape
+    inner = (slice(2, -2), slice(2, -2))
+    assert np.abs(mine[inner] - image[inner]).max() <= 0.5 + 1e-3  # nearest neighbour vs bilinear
+    # nerfstudio alone only crops depth maps: several pixels off near the border
+    naive = {"depth_image": torch.from_numpy(coords.copy())}
+    _undistort_image(cam, cam.distortion_params.numpy(), naive, coords.copy(), K_np.copy())
+    assert np.abs(naive["depth_image"].numpy()[inner] - image[inner]).max() > 3.0
+
+
+def test_method_is_registered_with_nerfstudio():
+    from nerfstudio.plugins.registry import discover_methods
+
+    methods, _ = discover_methods()
+    assert "glob3r-splatfacto" in methods
+    cfg = methods["glob3r-splatfacto"]
+    assert cfg.pipeline.model.depth_loss_mult > 0
+    assert type(cfg.pipeline.datamanager.dataparser).__name__ == "Glob3rSplatDataParserConfig"
+
+
+def test_glob3r_splatfacto_trains_on_cpu_and_its_depth_error_falls(synthetic_out):
+    from glob3r_ns.evaluation.splat import splatfacto_config, train_splatfacto, train_view_depth_error
+
+    out, _ = synthetic_out
+    cfg = splatfacto_config(out, depth_loss_mult=1.0, steps=16, max_init_points=300, sh_degree=0)
+    start = []
+    run = train_splatfacto(cfg, before=lambda pipeline: start.append(train_view_depth_error(pipeline)))
+    model = run.pipeline.model
+    assert next(model.parameters()).device.type == "cpu"
+    assert all(np.isfinite(list(loss.values())).all() and "depth_loss" in loss for loss in run.losses)
+    # confidence-weighted |D - D*| over all train views, before and after training
+    end = train_view_depth_error(run.pipeline)
+    assert end < 0.8 * start[0], (start, end)
+    # the packed depth batch: exact depth in scene units, confidence 1 on surfaces, 0 on the sky
+    packed = run.pipeline.datamanager.cached_train[0]["depth_image"]
+    assert packed.shape[-1] == 2 and set(np.unique(packed[..., 1].numpy())) <= {0.0, 1.0}
+    assert bool((packed[..., 1] > 0).any()) and bool((packed[..., 1] == 0).any())
