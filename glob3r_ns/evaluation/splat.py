@@ -238,7 +238,7 @@ def train_splatfacto(cfg, steps: int | None = None, before=None) -> SplatRun:
             for cb in callbacks:
                 cb.run_callback_at_location(step, location=TrainingCallbackLocation.AFTER_TRAIN_ITERATION)
             run.losses.append({k: float(v.detach()) for k, v in loss_dict.items()})
-            run.metrics.append({k: float(v) for k, v in metrics.items() if torch.as_tensor(v).numel() == 1})
+            run.metrics.append({k: float(torch.as_tensor(v).detach()) for k, v in metrics.items() if torch.as_tensor(v).numel() == 1})
     return run
 
 
