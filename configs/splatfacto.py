@@ -364,7 +364,7 @@ class Glob3rSplatfactoModel(SplatfactoModel):
             expected = render[..., 3:4]
             out["expected_depth"] = expected.squeeze(0)  # raw, for the losses
             out["depth"] = torch.where(alpha > 0, expected, expected.detach().max()).squeeze(0)
-            out["intrinsics"] = K[0]
+            self._last_K = K[0]  # (3, 3) of this render, for the normal term (not an output image)
         else:
             out["depth"] = None
         if background.shape[0] == 3 and not self.training:
@@ -396,7 +396,7 @@ class Glob3rSplatfactoModel(SplatfactoModel):
         if self.training and self.config.normal_smoothness_mult > 0:
             image = self.get_gt_img(batch["image"])[..., :3]
             loss_dict["normal_smoothness"] = self.config.normal_smoothness_mult * normal_smoothness_loss(
-                outputs["expected_depth"], outputs["intrinsics"], image
+                outputs["expected_depth"], self._last_K, image
             )
         return loss_dict
 
