@@ -1,9 +1,14 @@
-"""Dense depth: rescale a frontend's prior depth maps to the optimised reconstruction.
+"""Dense depth in the reconstruction's units, from every frontend.
 
 After bundle adjustment the sparse tracks give reliable depths at their pixels. For each image
-with a prior depth map we estimate one scale factor between prior and sparse depths with
-RANSAC (one sample fixes a scale hypothesis), refine it on the inliers, and return the rescaled
-depth (the paper's "Dense Reconstruction"). Depth is z-depth in the camera frame (OpenCV axes).
+with a prior depth map (learned frontends) we estimate one scale factor between prior and sparse
+depths with RANSAC (one sample fixes a scale hypothesis), refine it on the inliers, and return
+the rescaled depth (the paper's "Dense Reconstruction"). Without priors (the classical frontend)
+``dense_depth`` runs multi-view stereo from the optimised cameras (``glob3r_ns.mvs``), whose depth
+is in scene units by construction; the same RANSAC fit then *checks* that (scale 1 within
+``max_scale_deviation``). Either way a frame whose scale cannot be fitted or checked gets no
+depth and is listed in ``DenseDepth.skipped``: never a depth in the wrong units. Depth is z-depth
+in the camera frame (OpenCV axes).
 """
 
 from __future__ import annotations
@@ -14,7 +19,15 @@ import numpy as np
 
 from glob3r_ns.types import DenseDepth, FramePrior, Reconstruction
 
-__all__ = ["DepthAlignConfig", "ScaleFit", "align_dense_depth", "fit_depth_scale"]
+__all__ = [
+    "DepthAlignConfig",
+    "ScaleFit",
+    "align_dense_depth",
+    "check_depth_scale",
+    "dense_depth",
+    "fit_depth_scale",
+    "sparse_depths",
+]
 
 
 @dataclass(frozen=True)
@@ -31,6 +44,9 @@ class DepthAlignConfig:
     """Prior pixels with depth confidence below this are invalid (paper: 0.1)."""
     seed: int = 0
     """Random seed of the RANSAC sampling."""
+    max_scale_deviation: float = 0.02
+    """Depth that is already in scene units (multi-view stereo) passes the check when its fitted
+    scale is within 1 +- this; otherwise the frame gets no depth."""
 
 
 @dataclass(frozen=True)
@@ -77,6 +93,75 @@ def fit_depth_scale(prior: np.ndarray, sparse: np.ndarray, config: DepthAlignCon
     return ScaleFit(scale, inliers)
 
 
+def _sample_nearest(img: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """Nearest-pixel sample of (H, W) at (M, 2) pixels (+0.5 centres): no blending with the 0 of
+    invalid neighbours."""
+    h, w = img.shape
+    x = np.clip(np.floor(uv[:, 0]).astype(int), 0, w - 1)
+    y = np.clip(np.floor(uv[:, 1]).astype(int), 0, h - 1)
+    return img[y, x]
+
+
+def sparse_depths(recon: Reconstruction, i: int, tracks=None) -> tuple[np.ndarray, np.ndarray]:
+    """(M, 2) pixels and (M,) BA z-depths of image i's track observations (``tracks``: a subset
+    of ``recon.tracks`` with the same point ids, default all)."""
+    tr = recon.tracks if tracks is None else tracks
+    obs = tr.image_ids == i
+    X = recon.points[tr.point_ids[obs]]
+    return tr.uv[obs], (X @ recon.poses.R[i].T + recon.poses.t[i])[:, 2]
+
+
+def check_depth_scale(
+    recon: Reconstruction, dense: DenseDepth, config: DepthAlignConfig = DepthAlignConfig()
+) -> tuple[DenseDepth, dict[int, float]]:
+    """Keep the frames of ``dense`` (depth meant to be in scene units already) whose RANSAC scale
+    against the BA depths at track pixels is 1 within ``config.max_scale_deviation``.
+
+    Returns the kept depth (failures added to ``skipped``) and the fitted scale of every frame
+    that could be fitted."""
+    depth, conf, skipped = {}, {}, dict(dense.skipped)
+    scales: dict[int, float] = {}
+    for i, d in dense.depth.items():
+        uv, z = sparse_depths(recon, i)
+        fit = fit_depth_scale(_sample_nearest(d, uv), z, config) if z.size else None
+        if fit is None:
+            skipped[i] = f"fewer than {config.min_inliers} sparse points agree with the dense depth (scale unchecked)"
+            continue
+        scales[i] = fit.scale
+        if abs(fit.scale - 1.0) > config.max_scale_deviation:
+            skipped[i] = f"dense depth scale {fit.scale:.3f} against the sparse points (expected 1)"
+            continue
+        depth[i], conf[i] = d, dense.confidence[i]
+    return DenseDepth(depth, conf, skipped=dict(sorted(skipped.items()))), scales
+
+
+def dense_depth(
+    recon: Reconstruction,
+    images: list[np.ndarray],
+    priors: dict[int, FramePrior],
+    align: DepthAlignConfig = DepthAlignConfig(),
+    mvs=None,
+) -> DenseDepth | None:
+    """Dense depth and confidence of every registered image, in scene units.
+
+    images: (H, W, 3) uint8 at working resolution. priors: a learned frontend's depth per image
+    (may be empty). With priors: RANSAC-aligned prior depth, confidence from the multi-view
+    consistency check; without: multi-view stereo (``mvs``: an ``MVSConfig``), its scale checked.
+    """
+    from glob3r_ns.mvs import MVSConfig, compute_mvs, prior_confidence
+
+    mvs = MVSConfig() if mvs is None else mvs
+    args = (images, recon.cameras, recon.camera_of_image, recon.poses, recon.points, recon.tracks)
+    if priors:
+        aligned = align_dense_depth(recon, priors, align)
+        if aligned is None:
+            return None
+        dense = prior_confidence(aligned, *args, mvs)
+    else:
+        dense, _ = check_depth_scale(recon, compute_mvs(*args, mvs), align)
+    return dense
+
+
 def align_dense_depth(
     recon: Reconstruction, priors: dict[int, FramePrior], config: DepthAlignConfig = DepthAlignConfig()
 ) -> DenseDepth | None:
@@ -86,12 +171,14 @@ def align_dense_depth(
     """
     depth_out: dict[int, np.ndarray] = {}
     conf_out: dict[int, np.ndarray] = {}
+    skipped: dict[int, str] = {}
     tr = recon.tracks
     for i, prior in priors.items():
         if prior.depth is None or not recon.poses.registered[i]:
             continue
         obs = tr.image_ids == i
         if not np.any(obs):
+            skipped[i] = "no sparse point to fit the prior's scale"
             continue
         X = recon.points[tr.point_ids[obs]]
         z = (X @ recon.poses.R[i].T + recon.poses.t[i])[:, 2]
@@ -99,9 +186,10 @@ def align_dense_depth(
         dprior = np.where(conf >= config.min_confidence, prior.depth, 0.0)
         fit = fit_depth_scale(_sample_bilinear(dprior, tr.uv[obs]), z, config)
         if fit is None:
+            skipped[i] = f"fewer than {config.min_inliers} sparse points agree with the prior (no scale)"
             continue
         depth_out[i] = (dprior * fit.scale).astype(np.float32)
         conf_out[i] = np.where(dprior > 0, conf, 0.0).astype(np.float32)
     if not depth_out:
         return None
-    return DenseDepth(depth_out, conf_out)
+    return DenseDepth(depth_out, conf_out, skipped=dict(sorted(skipped.items())))

@@ -10,6 +10,11 @@ Output folder layout (every path relative to ``output_dir``)::
     depth/STEM.png           16-bit depth, ``depth_scale_to_integer_factor`` units per scene unit
     depths_2/ depths_4/ ...  nearest-neighbour downscales of the depth maps
     confidence/STEM.png      16-bit depth confidence, value / 65535 in [0, 1]
+    depth_npy/STEM.npy       float32 depth in scene units (same pixels as depth/, 0 = invalid)
+    dense_pc.ply             coloured fused dense points (confident pixels), transforms.json coordinates
+    undistorted/             when the camera has distortion, what COLMAP's image undistorter writes:
+                             images/, sparse/0 (PINHOLE), plus depth/ (PNG), depth_npy/, confidence/
+                             resampled onto the undistorted images (for the original 3DGS / gsplat)
 
 Conventions converted here (and nowhere else):
 - Our poses are ``cam_from_world`` with OpenCV camera axes. transforms.json holds
@@ -62,6 +67,7 @@ __all__ = [
     "export_reconstruction",
     "full_resolution_params",
     "write_downscales",
+    "write_undistorted",
 ]
 
 logger = logging.getLogger(__name__)
@@ -88,6 +94,9 @@ class ExportResult:
     applied_transform: (3, 4) the world transform written to transforms.json.
     mean_reprojection_error: mean pixel error of the written observations (full resolution).
     num_points: points written to sparse_pc.ply and points3D.bin.
+    dense_ply_path: dense_pc.ply, or None without depth. undistorted_dir: ``undistorted/`` or None
+    (pinhole camera, or no images in the output). skipped_depth: names of registered images that
+    got no depth (their depth maps are written as all-invalid), with the reason.
     """
 
     output_dir: Path
@@ -101,6 +110,9 @@ class ExportResult:
     applied_transform: np.ndarray
     mean_reprojection_error: float
     num_points: int
+    dense_ply_path: Path | None = None
+    undistorted_dir: Path | None = None
+    skipped_depth: dict[str, str] | None = None
 
     @property
     def num_registered(self) -> int:
@@ -230,11 +242,13 @@ def _remove_stale_tmp(output_dir: Path) -> None:
 def _remove_stale_depth(output_dir: Path, num_downscales: int) -> None:
     """Remove depth folders of an earlier export that this one does not write
     (``num_downscales`` -1: no depth at all, so depth/ and confidence/ go too)."""
-    stale = [] if num_downscales >= 0 else [output_dir / "depth", output_dir / "confidence"]
+    stale = [] if num_downscales >= 0 else [output_dir / "depth", output_dir / "confidence", output_dir / "depth_npy"]
     stale += [output_dir / f"depths_{2**k}" for k in range(max(num_downscales, 0) + 1, 8)]
     for folder in stale:
         if folder.is_dir():
             shutil.rmtree(folder)
+    if num_downscales < 0:
+        (output_dir / "dense_pc.ply").unlink(missing_ok=True)
 
 
 def _imwrite(path: Path, image: np.ndarray) -> None:
@@ -458,8 +472,10 @@ def _write_depth(
     conf_dir: Path,
     names: list[str],
     factor: float,
+    npy_dir: Path | None = None,
 ) -> None:
-    """16-bit depth and confidence PNGs of every image at full resolution.
+    """16-bit depth and confidence PNGs of every image at full resolution (and float32
+    ``STEM.npy`` depth in scene units into ``npy_dir``).
 
     Images without a depth map, and unregistered images (whose depth is not aligned to the
     reconstruction), get an all-zero (invalid) map: nerfstudio needs depth for every frame or
@@ -478,6 +494,8 @@ def _write_depth(
             d_full = cv2.resize(d, (w, h), interpolation=cv2.INTER_NEAREST)
             c = np.ones_like(d) if c is None else np.clip(np.nan_to_num(c.astype(np.float32)), 0.0, 1.0)
             c_full = cv2.resize(c, (w, h), interpolation=cv2.INTER_NEAREST)
+        if npy_dir is not None:
+            np.save(npy_dir / Path(names[i]).with_suffix(".npy").name, d_full.astype(np.float32))
         scaled = np.round(d_full.astype(np.float64) * factor)
         too_far = scaled > 65535
         overflow += int(too_far.sum())
@@ -518,6 +536,7 @@ def _transforms_dict(
         if depth_names is not None:
             frame["depth_file_path"] = Path("depth", depth_names[i]).as_posix()
             frame["depth_confidence_file_path"] = Path("confidence", depth_names[i]).as_posix()
+            frame["depth_npy_file_path"] = Path("depth_npy", depth_names[i]).with_suffix(".npy").as_posix()
         if not single_camera:
             c = int(recon.camera_of_image[i])
             frame.update(_intrinsics_json(full_params[c], model, tuple(full_sizes[c])))
@@ -533,6 +552,7 @@ def _transforms_dict(
     out["unregistered_frames"] = [entry(int(i)) for i in np.flatnonzero(~registered)]
     if depth_names is not None:
         out["depth_unit_scale_factor"] = 1.0 / depth_factor
+        out["dense_ply_file_path"] = "dense_pc.ply"
     return out
 
 
@@ -617,21 +637,46 @@ def export_reconstruction(
             raise ValueError(
                 "Two images share a base name (e.g. a.jpg and a.png); their depth maps would collide"
             )
-        tmp_d, tmp_c = _new_tmp_dir(output_dir), _new_tmp_dir(output_dir)
+        tmp_d, tmp_c, tmp_n = _new_tmp_dir(output_dir), _new_tmp_dir(output_dir), _new_tmp_dir(output_dir)
         try:
             _write_depth(
-                depth, recon, registered, full_sizes, tmp_d, tmp_c, depth_names, depth_scale_to_integer_factor
+                depth,
+                recon,
+                registered,
+                full_sizes,
+                tmp_d,
+                tmp_c,
+                depth_names,
+                depth_scale_to_integer_factor,
+                npy_dir=tmp_n,
             )
             depth_dir, conf_dir = output_dir / "depth", output_dir / "confidence"
             _swap_dir_in(tmp_d, depth_dir)
             _swap_dir_in(tmp_c, conf_dir)
+            _swap_dir_in(tmp_n, output_dir / "depth_npy")
         except BaseException:
-            shutil.rmtree(tmp_d, ignore_errors=True)
-            shutil.rmtree(tmp_c, ignore_errors=True)
+            for t in (tmp_d, tmp_c, tmp_n):
+                shutil.rmtree(t, ignore_errors=True)
             raise
         if num_downscales > 0:
             write_downscales(depth_dir, output_dir, "depths", num_downscales, nearest=True)
+        from glob3r_ns.mvs import fuse_point_cloud
+
+        dense_points, dense_colors = fuse_point_cloud(
+            depth, images.images, recon.cameras, recon.camera_of_image, recon.poses
+        )
+        dense_ply = output_dir / "dense_pc.ply"
+        _write_ply(dense_ply, dense_points @ APPLIED_TRANSFORM[:, :3].T + APPLIED_TRANSFORM[:, 3], dense_colors)
     _remove_stale_depth(output_dir, num_downscales if depth_dir is not None else -1)
+    undistorted_dir = None
+    if np.any(recon.cameras.params[:, 4:8] != 0) and all(
+        (output_dir / "images" / file_names[i]).is_file() for i in np.flatnonzero(registered)
+    ):
+        undistorted_dir = write_undistorted(
+            output_dir, depth_names if depth_dir is not None else None, depth_scale_to_integer_factor
+        )
+    elif (output_dir / "undistorted").is_dir():
+        shutil.rmtree(output_dir / "undistorted")
 
     # transforms.json, last
     out = _transforms_dict(
@@ -661,4 +706,76 @@ def export_reconstruction(
         applied_transform=APPLIED_TRANSFORM.copy(),
         mean_reprojection_error=mean_error,
         num_points=int(recon.points.shape[0]),
+        dense_ply_path=output_dir / "dense_pc.ply" if depth_dir is not None else None,
+        undistorted_dir=undistorted_dir,
+        skipped_depth=(
+            {images.names[i]: why for i, why in depth.skipped.items() if registered[i]} if depth is not None else None
+        ),
     )
+
+
+def write_undistorted(output_dir: Path, depth_names: list[str] | None, factor: float = 1000.0) -> Path:
+    """Write ``output_dir/undistorted`` from ``output_dir/sparse/0`` and ``output_dir/images``, as
+    COLMAP's image undistorter does (pycolmap.undistort_images: images/ and a PINHOLE model),
+    with the model in ``sparse/0`` (where the original 3DGS trainer and gsplat look) instead of
+    ``sparse/``; COLMAP's stereo/ workspace and scripts are left out. With ``depth_names`` the
+    depth (``depth_npy/`` float, ``depth/`` PNG) and ``confidence/`` maps are resampled onto the
+    undistorted images: each undistorted pixel takes the nearest pixel of the distorted map on the
+    same ray (z-depth is unchanged by undistortion). Returns the folder."""
+    import pycolmap
+
+    tmp = _new_tmp_dir(output_dir)
+    try:
+        pycolmap.undistort_images(str(tmp), str(output_dir / "sparse" / "0"), str(output_dir / "images"))
+        s0 = tmp / "sparse" / "0"
+        s0.mkdir()
+        for f in (tmp / "sparse").iterdir():
+            if f.is_file():
+                os.replace(f, s0 / f.name)
+        shutil.rmtree(tmp / "stereo", ignore_errors=True)
+        for f in tmp.glob("run-colmap-*.sh"):
+            f.unlink()
+        if depth_names is not None:
+            _undistort_depth(output_dir, tmp, depth_names, factor)
+        final = output_dir / "undistorted"
+        _swap_dir_in(tmp, final)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return final
+
+
+def _undistort_depth(output_dir: Path, out: Path, depth_names: list[str], factor: float) -> None:
+    import pycolmap
+
+    dist_rec = pycolmap.Reconstruction(str(output_dir / "sparse" / "0"))
+    und_rec = pycolmap.Reconstruction(str(out / "sparse" / "0"))
+    for sub in ("depth", "depth_npy", "confidence"):
+        (out / sub).mkdir()
+    by_name = {Path(n).stem: n for n in depth_names}
+    for image in und_rec.images.values():
+        name = by_name.get(Path(image.name).stem)
+        if name is None:
+            continue
+        src = output_dir / "depth_npy" / Path(name).with_suffix(".npy").name
+        d = np.load(src)
+        c = cv2.imread(str(output_dir / "confidence" / name), cv2.IMREAD_UNCHANGED)
+        cam_u = und_rec.cameras[image.camera_id]
+        cam_d = dist_rec.cameras[dist_rec.images[image.image_id].camera_id]
+        w, h = int(cam_u.width), int(cam_u.height)
+        vv, uu = np.mgrid[0:h, 0:w]
+        uv = np.stack([uu.ravel() + 0.5, vv.ravel() + 0.5], 1).astype(np.float64)
+        xy = cam_u.cam_from_img(uv)
+        uv_d = cam_d.img_from_cam(np.c_[xy, np.ones(len(xy))])
+        col, row = np.floor(uv_d[:, 0]).astype(int), np.floor(uv_d[:, 1]).astype(int)
+        inside = (col >= 0) & (col < d.shape[1]) & (row >= 0) & (row < d.shape[0])
+        du = np.zeros(h * w, np.float32)
+        cu = np.zeros(h * w, np.uint16)
+        du[inside] = d[row[inside], col[inside]]
+        cu[inside] = c[row[inside], col[inside]]
+        du, cu = du.reshape(h, w), cu.reshape(h, w)
+        np.save(out / "depth_npy" / Path(name).with_suffix(".npy").name, du)
+        scaled = np.round(du.astype(np.float64) * factor)
+        scaled[scaled > 65535] = 0
+        _imwrite(out / "depth" / name, scaled.astype(np.uint16))
+        _imwrite(out / "confidence" / name, cu)

@@ -23,10 +23,11 @@ from typing import Literal
 import numpy as np
 
 from glob3r_ns.bundle_adjustment import BAConfig, bundle_adjust
-from glob3r_ns.depth import DepthAlignConfig, align_dense_depth
+from glob3r_ns.depth import DepthAlignConfig, dense_depth
 from glob3r_ns.frontends import FrontendConfig, make_frontend
 from glob3r_ns.frontends.classical import ClassicalFrontendConfig
 from glob3r_ns.image_io import load_image_set
+from glob3r_ns.mvs import MVSConfig
 from glob3r_ns.positioning import PositioningConfig, global_positioning
 from glob3r_ns.refinement import RefineConfig, RefineResult, refine
 from glob3r_ns.rotation_averaging import RotationAveragingConfig, average_rotations
@@ -95,8 +96,13 @@ class PipelineConfig:
     principal_point_max_offset: float = 0.05
     """Largest accepted principal-point offset from the image centre, as a fraction of the longer
     image side."""
-    depth: DepthAlignConfig = field(default_factory=DepthAlignConfig)
-    """Alignment of the frontend's dense depth to the reconstruction (when it has depth)."""
+    depth: bool = True
+    """Compute dense depth + confidence for every registered image (multi-view stereo, or the
+    learned frontend's depth aligned and checked) and write it (depth/, confidence/, dense_pc.ply)."""
+    depth_align: DepthAlignConfig = field(default_factory=DepthAlignConfig)
+    """Scale alignment of prior depth to the reconstruction, and the scale check of stereo depth."""
+    mvs: MVSConfig = field(default_factory=MVSConfig)
+    """Multi-view stereo (plane sweep) after bundle adjustment."""
 
 
 @dataclass(frozen=True)
@@ -291,9 +297,10 @@ def run_pipeline(
         tracks=ref.tracks,
         reprojection_error=ref.reprojection_error,
     )
-    if priors:
+    if config.depth:
         with stages.stage("dense depth"):
-            recon = replace(recon, dense=align_dense_depth(recon, priors, config.depth))
+            dense = dense_depth(recon, images.images, priors, config.depth_align, config.mvs)
+            recon = replace(recon, dense=dense)
     peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # KiB on Linux
     dropped = [images.names[i] for i in range(n) if not recon.poses.registered[i]]
     return PipelineResult(recon, images, plan, stages.timings, peak_mb, dropped)

@@ -39,7 +39,7 @@ import numpy as np
 from .geometry import distort, pixels_to_rays, undistort
 from .types import CameraModel, Cameras, Poses
 
-__all__ = ["SyntheticConfig", "SyntheticScene", "look_at", "render_scene", "write_scene"]
+__all__ = ["SyntheticConfig", "SyntheticScene", "look_at", "render_scene", "sparse_tracks", "write_scene"]
 
 
 @dataclass(frozen=True)
@@ -594,3 +594,47 @@ def write_scene(scene: SyntheticScene, folder: Path, write_depths: bool = False)
     }
     (folder / "transforms.json").write_text(json.dumps(meta, indent=2))
     return img_dir
+
+
+def sparse_tracks(scene: SyntheticScene, per_image: int = 200, seed: int = 0):
+    """Exact sparse structure for tests of the stages after BA: ``(points (P, 3), Tracks)``.
+
+    ``per_image`` random surface pixels of each view are lifted with the exact depth; each point
+    is observed in every view where it projects inside the image and is not occluded (the view's
+    exact depth at the nearest pixel agrees within 1 %), at its exact (distorted) projection.
+    """
+    from .geometry import project
+    from .types import Tracks
+
+    rng = np.random.default_rng(seed)
+    params = scene.cameras.params[0]
+    h, w = scene.depths[0].shape
+    pts = []
+    for i, d in enumerate(scene.depths):
+        ys, xs = np.nonzero(d > 0)
+        pick = rng.choice(ys.shape[0], min(per_image, ys.shape[0]), replace=False)
+        uv = np.stack([xs[pick] + 0.5, ys[pick] + 0.5], 1)
+        X = scene.world_points(i, uv)
+        pts.append(X[np.all(np.isfinite(X), 1)])
+    P = np.concatenate(pts)
+    image_ids, point_ids, uvs = [], [], []
+    for i in range(len(scene.images)):
+        Xc = P @ scene.poses.R[i].T + scene.poses.t[i]
+        uv = project(Xc, params)
+        col, row = np.floor(uv[:, 0]).astype(int), np.floor(uv[:, 1]).astype(int)
+        inside = (Xc[:, 2] > 0) & (col >= 0) & (col < w) & (row >= 0) & (row < h)
+        z = np.zeros(P.shape[0])
+        z[inside] = scene.depths[i][row[inside], col[inside]]
+        seen = inside & (np.abs(z - Xc[:, 2]) < 0.01 * Xc[:, 2])
+        image_ids.append(np.full(int(seen.sum()), i))
+        point_ids.append(np.flatnonzero(seen))
+        uvs.append(uv[seen])
+    tracks = Tracks(
+        np.concatenate(image_ids).astype(np.int64),
+        np.concatenate(point_ids).astype(np.int64),
+        np.concatenate(uvs),
+        np.ones(sum(len(a) for a in image_ids)),
+        P.shape[0],
+    )
+    tracks, kept = tracks.subset_with_index(np.ones(tracks.num_observations, dtype=bool))
+    return P[kept], tracks

@@ -282,10 +282,13 @@ class DenseDepth:
 
     depth: image index -> (H, W) float32 z-depth at working resolution (0 = invalid).
     confidence: image index -> (H, W) float32 in [0, 1].
+    skipped: image index -> why that image has no depth (too few sparse points for a scale or a
+        depth range, no source view, ...); such images get no depth, never one in other units.
     """
 
     depth: dict[int, np.ndarray]
     confidence: dict[int, np.ndarray]
+    skipped: dict[int, str] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)

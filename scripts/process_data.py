@@ -88,7 +88,8 @@ def _check_writable(output_dir: Path) -> None:
 
 
 def _our_output_paths(output_dir: Path) -> list[Path]:
-    names = ["images", "depth", "confidence", "sparse/0", "sparse_pc.ply", "transforms.json"]
+    names = ["images", "depth", "confidence", "depth_npy", "sparse/0", "sparse_pc.ply", "dense_pc.ply"]
+    names += ["undistorted", "transforms.json"]
     names += [f"images_{2**k}" for k in range(1, 8)] + [f"depths_{2**k}" for k in range(1, 8)]
     return [output_dir / n for n in names]
 
@@ -396,6 +397,8 @@ class ProcessGlob3r:
             CONSOLE.print(
                 f"[yellow]Not registered (left out of transforms.json):[/yellow] {export.unregistered}"
             )
+        if export.skipped_depth:
+            CONSOLE.print(f"[yellow]No dense depth (written as invalid):[/yellow] {export.skipped_depth}")
         CONSOLE.print(stage_time_table(timings, total_s))
         out = export.output_dir
         depth = ", depth/ + confidence/" if export.depth_dir is not None else ""

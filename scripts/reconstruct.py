@@ -6,6 +6,7 @@ glob3r-ns reconstruct --output OUT        # the embedded synthetic scene, scored
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import sys
 import tempfile
@@ -37,11 +38,16 @@ class Reconstruct:
     """Pipeline settings."""
     synthetic: SyntheticConfig = field(default_factory=SyntheticConfig)
     """The embedded synthetic scene (used only without --images)."""
+    depth: bool = True
+    """Dense depth (multi-view stereo or the frontend's aligned depth): depth/, confidence/,
+    depth_npy/, dense_pc.ply; --no-depth skips it (and --pipeline.no-depth)."""
     verbose: bool = False
     """Log every stage's details."""
 
     def main(self) -> int:
         logging.basicConfig(level=logging.DEBUG if self.verbose else logging.WARNING, format="%(message)s")
+        if not self.depth:
+            self.pipeline = dataclasses.replace(self.pipeline, depth=False)
         if self.images is None:
             return self._demo()
         return 0 if run_and_report(self.images, self.output, self.pipeline) is not None else 1
@@ -98,6 +104,11 @@ def print_summary(result: PipelineResult, total_s: float) -> None:
     )
     if result.dropped_images:
         console.print(f"[yellow]Not registered:[/yellow] {', '.join(result.dropped_images)}")
+    dense = rec.dense
+    if dense is not None and dense.skipped:
+        skipped = [rec.names[i] for i in dense.skipped if rec.poses.registered[i]]
+        if skipped:
+            console.print(f"[yellow]No dense depth:[/yellow] {', '.join(skipped)}")
     console.print(stage_time_table(result.timings, total_s))
     console.print(f"peak memory {result.peak_memory_mb:.0f} MB")
     if result.export is not None:
