@@ -88,7 +88,11 @@ class MVSConfig:
     min_angle_deg: float = 1.0
     """Source views whose median triangulation angle with the reference is smaller are not used."""
     min_texture: float = 2.0 / 255.0
-    """Reference windows with grey std under this (grey in [0, 1]) get zero confidence."""
+    """Pixels whose (2 texture_radius + 1)^2 neighbourhood has a grey std under this (grey in
+    [0, 1]) get zero confidence (sky, blank walls)."""
+    texture_radius: int = 1
+    """Half size of the texture test window (smaller than the NCC window, so that textureless
+    pixels next to a textured edge are still rejected)."""
     min_ncc: float = 0.5
     """Best NCC under this gives zero confidence."""
     consistency_px: float = 1.0
@@ -559,9 +563,9 @@ def _sweep_frame(
             hyp = (inv_d[None] + offs[:, None, None]).clamp_min(0.5 * inv_lo)
         agg = _aggregate(volume(ref, srcv, 1.0 / hyp), config.top_k)
         inv_d, score = _best_inverse_depth(agg, hyp, torch.full_like(agg[0], delta))
-    g = ref.grey
-    mu = _box(g, r)
-    std = torch.sqrt((_box(g * g, r) - mu * mu).clamp_min(0.0))[0, 0]
+    g, rt = ref.grey, config.texture_radius
+    mu = _box(g, rt)
+    std = torch.sqrt((_box(g * g, rt) - mu * mu).clamp_min(0.0))[0, 0]
     depth = torch.where(inv_d > 0, 1.0 / inv_d.clamp_min(1e-12), torch.zeros_like(inv_d))
     return depth, score, std
 
