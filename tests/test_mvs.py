@@ -180,3 +180,26 @@ def test_scale_check_rejects_depth_in_wrong_units(orbit):
     wrong = DenseDepth({i: d * 1.1 for i, d in dense.depth.items()}, dense.confidence)
     bad, _ = check_depth_scale(recon, wrong)
     assert not bad.depth and len(bad.skipped) == len(dense.depth)
+
+
+def test_prior_depth_is_aligned_and_checked_for_consistency(orbit):
+    """Learned-frontend path: priors in unknown units are scaled to the scene; a frame whose
+    prior disagrees with its neighbours gets (almost) no confidence."""
+    from glob3r_ns.types import FramePrior
+
+    scene, points, tracks, _ = orbit
+    rng = np.random.default_rng(0)
+    priors = {}
+    for i, gt in enumerate(scene.depths):
+        d = gt / 3.7
+        if i == 2:  # wrong shape, right scale at the sparse points is impossible: noise
+            d = np.where(gt > 0, d * rng.uniform(0.7, 1.3, gt.shape), 0.0)
+        priors[i] = FramePrior(frame=i, depth=d.astype(np.float32), depth_confidence=np.ones_like(gt))
+    dense = dense_depth(_recon(scene, points, tracks), scene.images, priors, DepthAlignConfig(), MVSConfig())
+    for i in (0, 1, 3, 4):
+        gt, d, c = scene.depths[i], dense.depth[i], dense.confidence[i]
+        ok = c > 0
+        assert ok.sum() > 0.5 * (gt > 0).sum()
+        np.testing.assert_allclose(d[ok], gt[ok], rtol=0.01)
+    if 2 in dense.depth:
+        assert (dense.confidence[2] > 0).mean() < 0.1
