@@ -40,6 +40,7 @@ resolution.
 from __future__ import annotations
 
 import logging
+from collections import OrderedDict
 from dataclasses import dataclass
 
 import numpy as np
@@ -604,12 +605,18 @@ def compute_mvs(
     todo = [int(i) for i in (frames if frames is not None else np.flatnonzero(reg))]
     params = {int(i): cameras.params[int(camera_of_image[i])] for i in range(len(images))}
     sources = select_sources(poses, points, tracks, config.num_sources, config.min_angle_deg)
-    cache: dict[tuple[int, float], _View] = {}
+    cache: OrderedDict[tuple[int, float], _View] = OrderedDict()
+    capacity = 6 * (config.num_sources + 1)  # recent images and levels (bounded memory)
 
-    def views(j: int, scale: float) -> _View:  # each image and level is prepared once
-        if (j, scale) not in cache:
-            cache[(j, scale)] = _make_view(images[j], params[j], scale, dev)
-        return cache[(j, scale)]
+    def views(j: int, scale: float) -> _View:  # an image at a level, prepared once while recent
+        key = (j, scale)
+        if key in cache:
+            cache.move_to_end(key)
+        else:
+            cache[key] = _make_view(images[j], params[j], scale, dev)
+            if len(cache) > capacity:
+                cache.popitem(last=False)
+        return cache[key]
 
     skipped: dict[int, str] = {}
     depths: dict[int, torch.Tensor] = {}
@@ -629,8 +636,18 @@ def compute_mvs(
             continue
         d, s, std = _sweep_frame(i, images, params, poses, srcs, rng[0], rng[1], config, reference, views)
         depths[i], scores[i], stds[i] = d, s, std
-    rays = {i: views(i, 1.0).rays for i in depths}
+    rays = _Rays(views)
     return _finish(depths, rays, poses, params, sources, config, skipped, scores, stds)
+
+
+class _Rays:
+    """rays[i]: (h, w, 3) working-resolution rays of image i, from the bounded view cache."""
+
+    def __init__(self, views) -> None:
+        self.views = views
+
+    def __getitem__(self, i: int) -> torch.Tensor:
+        return self.views(i, 1.0).rays
 
 
 def _finish(depths, rays, poses, params, sources, config: MVSConfig, skipped, scores, stds) -> DenseDepth:
