@@ -81,7 +81,8 @@ class ProcessDataError(ValueError):
 def _outputs(num_downscales: int, images: bool) -> tuple[list[str], list[str]]:
     """(paths this run may write, stale paths of ours it removes), relative to OUT."""
     n = max(num_downscales, 0)
-    writes = ["transforms.json", "sparse_pc.ply", "sparse/0", "depth", "confidence"]
+    writes = ["transforms.json", "sparse_pc.ply", "dense_pc.ply", "sparse/0", "depth", "confidence"]
+    writes += ["depth_npy", "undistorted"]
     writes += [f"depths_{2**k}" for k in range(1, n + 1)]
     stale = [f"depths_{2**k}" for k in range(n + 1, 8)]
     if images:
@@ -427,6 +428,10 @@ class ProcessGlob3r:
             original = {new: old for old, new in renamed.items()}
             names = ", ".join(original.get(n, n) for n in export.unregistered)
             CONSOLE.print(f"[yellow]Not registered (left out of transforms.json):[/yellow] {escape(names)}")
+        if export.skipped_depth:
+            original = {new: old for old, new in renamed.items()}
+            names = ", ".join(original.get(n, n) for n in export.skipped_depth)
+            CONSOLE.print(f"[yellow]No dense depth (written as invalid):[/yellow] {escape(names)}")
         CONSOLE.print(stage_time_table(timings, total_s))
         out = export.output_dir
         depth = ", depth/ + confidence/" if export.depth_dir is not None else ""

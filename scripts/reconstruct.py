@@ -41,7 +41,17 @@ __all__ = [
     "run_and_report",
 ]
 
-RECONSTRUCT_OUTPUTS = ("transforms.json", "sparse_pc.ply", "sparse/0", "images", "depth", "confidence")
+RECONSTRUCT_OUTPUTS = (
+    "transforms.json",
+    "sparse_pc.ply",
+    "dense_pc.ply",
+    "sparse/0",
+    "images",
+    "depth",
+    "confidence",
+    "depth_npy",
+    "undistorted",
+)
 """What ``glob3r-ns reconstruct`` writes into --output (relative paths)."""
 _STALE_OUTPUTS = tuple(f"{d}_{2**k}" for d in ("images", "depths") for k in range(1, 8))
 """Downscales an ns-process-data glob3r run may have left in the same folder: ours are removed
@@ -62,6 +72,9 @@ class Reconstruct:
     """Pipeline settings."""
     synthetic: SyntheticConfig = field(default_factory=SyntheticConfig)
     """The embedded synthetic scene (used only without --images)."""
+    depth: bool = True
+    """Dense depth (multi-view stereo or the frontend's aligned depth): depth/, confidence/,
+    depth_npy/, dense_pc.ply; --no-depth skips it (and --pipeline.no-depth)."""
     min_registered_fraction: float = 0.5
     """Exit with status 3 (outputs still written) when fewer than this fraction of the images
     are registered."""
@@ -78,6 +91,8 @@ class Reconstruct:
 
     def main(self) -> int:
         logging.basicConfig(level=logging.DEBUG if self.verbose else logging.WARNING, format="%(message)s")
+        if not self.depth:
+            self.pipeline = dataclasses.replace(self.pipeline, depth=False)
         if self.images is None:
             return self._demo()
         config = self.pipeline
@@ -176,18 +191,12 @@ def run_and_report(
 def _moved(export, staging: Path, output: Path):
     """The ExportResult with its paths in ``output`` instead of the staging folder."""
 
-    def move(p):
-        return None if p is None else output / Path(p).relative_to(staging)
-
-    return dataclasses.replace(
-        export,
-        output_dir=output,
-        transforms_path=move(export.transforms_path),
-        ply_path=move(export.ply_path),
-        colmap_dir=move(export.colmap_dir),
-        depth_dir=move(export.depth_dir),
-        confidence_dir=move(export.confidence_dir),
-    )
+    moved = {
+        f.name: output / Path(value).relative_to(staging)
+        for f in dataclasses.fields(export)
+        if isinstance(value := getattr(export, f.name), Path) and Path(value).is_relative_to(staging)
+    }
+    return dataclasses.replace(export, **moved)
 
 
 def print_summary(result: PipelineResult, total_s: float, min_registered_fraction: float = 0.5) -> None:
@@ -204,6 +213,11 @@ def print_summary(result: PipelineResult, total_s: float, min_registered_fractio
     )
     if result.dropped_images:
         console.print(f"[yellow]Not registered:[/yellow] {', '.join(result.dropped_images)}")
+    dense = rec.dense
+    if dense is not None and dense.skipped:
+        skipped = [rec.names[i] for i in dense.skipped if rec.poses.registered[i]]
+        if skipped:
+            console.print(f"[yellow]No dense depth:[/yellow] {', '.join(skipped)}")
     console.print(stage_time_table(result.timings, total_s))
     console.print(f"peak memory {result.peak_memory_mb:.0f} MB")
     if result.export is not None:
