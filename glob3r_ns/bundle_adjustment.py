@@ -141,7 +141,8 @@ class BAResult:
     iterations: LM iterations run (accepted and rejected).
     residuals: (O, 2) float64 pixel residuals ``projected - observed`` of every observation of the
         input tracks at the solution; NaN for observations in unregistered images.
-    converged: a tolerance was met before ``max_iterations``.
+    converged: a tolerance was met before ``max_iterations`` with a finite cost (False, and
+        nothing changed, when the initial cost is not finite).
     """
 
     poses: Poses
@@ -1076,6 +1077,20 @@ def _bundle_adjust(poses, cameras, camera_of_image, points, tracks, config, dtyp
     Jr = _project(prob, R, t, params, X, jacobians=True, out=_ws(prob, "J0", J_shape, X))
     cost, wt = _cost(prob, Jr[:, 3], config)
     initial_cost = cost
+    if not bool(torch.isfinite(cost)):
+        # a NaN or infinite start (a point at infinity, a camera whose distortion overflows):
+        # every step would be rejected and the shrinking trust region would end the loop looking
+        # "converged"; report it unconverged, unchanged, for the caller to act on
+        bad = ~torch.isfinite(Jr[:, 3]).all(0)
+        log.warning(
+            "bundle adjustment starts from a non-finite cost (%d of %d observations non-finite); nothing done",
+            int(bad.sum()),
+            bad.shape[0],
+        )
+        residuals[obs] = Jr[:, 3].T.double().cpu().numpy()
+        _keep_workspace(prob, device, dtype)
+        pts0 = np.array(points, np.float64)
+        return BAResult(poses, cameras, pts0, float(initial_cost), float(initial_cost), 0, residuals, False)
     radius = torch.tensor(config.initial_trust_radius, dtype=dtype, device=device)
     factor = torch.tensor(2.0, dtype=dtype, device=device)
     done = torch.zeros((), dtype=torch.bool, device=device)
@@ -1121,6 +1136,7 @@ def _bundle_adjust(poses, cameras, camera_of_image, points, tracks, config, dtyp
         if (it + 1) % check_every == 0 and bool(done):
             break
 
+    converged = converged & torch.isfinite(cost)  # a non-finite cost is never a converged solve
     r = Jr[:, 3]  # the residuals at the final state (Jr is always its linearisation)
     residuals[obs] = r.T.double().cpu().numpy()  # copied out: the buffers are kept for the next call
     _keep_workspace(prob, device, dtype)

@@ -27,7 +27,7 @@ from collections.abc import Sequence
 import numpy as np
 from scipy.optimize import minimize_scalar
 
-__all__ = ["calibration_matrix", "estimate_shared_focal", "focal_cost", "informative_pairs"]
+__all__ = ["calibration_matrix", "estimate_shared_focal", "focal_cost", "focal_is_determined", "informative_pairs"]
 
 
 def calibration_matrix(f: float, width: int, height: int) -> np.ndarray:
@@ -102,6 +102,30 @@ def informative_pairs(
     return _informative(_cost_matrix(F, width, height, log_f), log_f, F, width, height, fit_max, contrast)
 
 
+def _enough(useful: np.ndarray, min_informative: int, min_informative_fraction: float) -> bool:
+    return bool(useful.sum() >= max(min_informative, min_informative_fraction * useful.shape[0]))
+
+
+def focal_is_determined(
+    F_list: Sequence[np.ndarray],
+    width: int,
+    height: int,
+    min_factor: float = 0.3,
+    max_factor: float = 5.0,
+    grid: int = 120,
+    min_informative: int = 3,
+    min_informative_fraction: float = 0.2,
+) -> bool:
+    """Whether ``estimate_shared_focal`` would estimate the focal from these pairs (enough of them
+    are informative) rather than return its prior. False for no pair."""
+    if len(F_list) == 0:
+        return False
+    F = np.asarray(F_list, dtype=np.float64).reshape(-1, 3, 3)
+    F = F / np.linalg.norm(F, axis=(1, 2), keepdims=True)
+    useful = informative_pairs(F, width, height, min_factor, max_factor, grid)
+    return _enough(useful, min_informative, min_informative_fraction)
+
+
 def estimate_shared_focal(
     F_list: Sequence[np.ndarray],
     weights: Sequence[float] | np.ndarray | None,
@@ -135,7 +159,7 @@ def estimate_shared_focal(
     log_f = _log_grid(width, height, min_factor, max_factor, grid)
     C = _cost_matrix(F, width, height, log_f)  # computed once: informativeness and the shared cost
     useful = _informative(C, log_f, F, width, height, FIT_MAX, CONTRAST)
-    if useful.sum() < max(min_informative, min_informative_fraction * F.shape[0]):
+    if not _enough(useful, min_informative, min_informative_fraction):
         return prior_factor * float(max(width, height))
     F, w = F[useful], w[useful]
 

@@ -23,10 +23,12 @@ from typing import Literal
 import numpy as np
 
 from glob3r_ns.bundle_adjustment import BAConfig, bundle_adjust
+from glob3r_ns.calibration import focal_is_determined
 from glob3r_ns.depth import DepthAlignConfig, align_dense_depth
 from glob3r_ns.frontends import FrontendConfig, make_frontend
 from glob3r_ns.frontends.classical import ClassicalFrontendConfig
 from glob3r_ns.image_io import load_image_set
+from glob3r_ns.intrinsics import IntrinsicsConfig, camera_problems, image_problems, select_intrinsics
 from glob3r_ns.positioning import PositioningConfig, global_positioning
 from glob3r_ns.refinement import RefineConfig, RefineResult, refine
 from glob3r_ns.rotation_averaging import RotationAveragingConfig, average_rotations
@@ -97,6 +99,9 @@ class PipelineConfig:
     image side."""
     depth: DepthAlignConfig = field(default_factory=DepthAlignConfig)
     """Alignment of the frontend's dense depth to the reconstruction (when it has depth)."""
+    intrinsics_selection: IntrinsicsConfig = field(default_factory=IntrinsicsConfig)
+    """Which estimated intrinsics the refinement frees (``intrinsics.select_intrinsics``) and the
+    checks every camera and image must pass before a result is returned."""
 
 
 @dataclass(frozen=True)
@@ -114,6 +119,9 @@ class PipelineResult:
     peak_memory_mb: float
     dropped_images: list[str]
     export: object | None = None
+    warnings: list[str] = field(default_factory=list)
+    """What the run decided that a user should know (images unregistered after refinement and why,
+    intrinsics held because the capture does not determine them)."""
 
     @property
     def mean_reprojection_error(self) -> float:
@@ -205,6 +213,85 @@ def _with_principal_point(ref: RefineResult, camera_of_image: np.ndarray, ba: BA
     return replace(ref, poses=res.poses, cameras=res.cameras, points=res.points, reprojection_error=error)
 
 
+def _focal_from_pairs(images: ImageSet, matches: list, predictions: list[WindowPrediction]) -> bool:
+    """Whether the start focal was determined by the data: the frontend predicted intrinsics (a
+    learned frontend's K priors), or the verified pairs' fundamental matrices pin it down for
+    every camera (``calibration.focal_is_determined``); else it is an uninformed default."""
+    if any(p.K is not None for pred in predictions for p in pred.priors.values()) and not any(
+        m.F is not None for m in matches
+    ):
+        return True
+    cams = images.camera_of_image
+    for c in np.unique(cams):
+        Fs = [m.F for m in matches if m.F is not None and cams[m.i] == c and cams[m.j] == c]
+        w, h = images.size(int(np.flatnonzero(cams == c)[0]))
+        if not focal_is_determined(Fs, w, h):
+            return False
+    return True
+
+
+def _unregister_unsupported(ref: RefineResult, images: ImageSet, config: PipelineConfig):
+    """``ref`` with the registered images that ``intrinsics.image_problems`` rejects unregistered
+    (their observations removed, points left with fewer than two dropped); and image -> why."""
+    threshold = config.refinement.max_error_px[-1] if config.refinement.max_error_px else np.inf
+    e = ref.reprojection_error
+    inlier = np.isfinite(e) & (e <= threshold)
+    lost = image_problems(
+        ref.poses, ref.cameras, images.camera_of_image, ref.points, ref.tracks, inlier, config.intrinsics_selection
+    )
+    if not lost:
+        return ref, lost
+    registered = np.array(ref.poses.registered)
+    registered[list(lost)] = False
+    tracks, old = ref.tracks.subset_with_index(registered[ref.tracks.image_ids])
+    keep_obs = registered[ref.tracks.image_ids]
+    keep_obs &= np.isin(ref.tracks.point_ids, old)
+    R, t = np.array(ref.poses.R), np.array(ref.poses.t)
+    R[list(lost)], t[list(lost)] = np.eye(3), 0.0  # unregistered rows are identity / zero (types.Poses)
+    poses = replace(ref.poses, R=R, t=t, registered=registered)
+    return (
+        replace(
+            ref,
+            poses=poses,
+            points=ref.points[old],
+            tracks=tracks,
+            reprojection_error=ref.reprojection_error[keep_obs],
+            point_index=ref.point_index[old],
+        ),
+        lost,
+    )
+
+
+def _check_result(ref: RefineResult, images: ImageSet, config: PipelineConfig) -> None:
+    """Raise ReconstructionError unless every registered camera is finite and plausible (a NaN or
+    runaway camera is never returned as a success)."""
+    reg = np.asarray(ref.poses.registered, bool)
+    if reg.sum() < 2:
+        raise ReconstructionError(
+            f"only {int(reg.sum())} image(s) of {images.root} are supported by enough inlier observations "
+            "after refinement; the images need more overlap (or texture) for structure from motion"
+        )
+    problems = []
+    if not (np.all(np.isfinite(ref.poses.R[reg])) and np.all(np.isfinite(ref.poses.t[reg]))):
+        problems.append("non-finite camera poses")
+    if not np.all(np.isfinite(ref.points)):
+        problems.append(f"{int((~np.isfinite(ref.points).all(1)).sum())} non-finite points")
+    used = np.unique(images.camera_of_image[reg])
+    cams = replace(ref.cameras, params=ref.cameras.params[used], sizes=ref.cameras.sizes[used])
+    if images.known_cameras is None:
+        problems += camera_problems(cams, config.intrinsics_selection)
+    elif not np.all(np.isfinite(cams.params)):
+        problems.append("non-finite intrinsics")
+    e = ref.reprojection_error[reg[ref.tracks.image_ids]]
+    if not np.all(np.isfinite(e)):
+        problems.append("non-finite reprojection errors")
+    if problems:
+        raise ReconstructionError(
+            f"the reconstruction of {images.root} is not plausible ({'; '.join(problems)}); try "
+            "--pipeline.intrinsics with the camera's focal length, or more overlapping images"
+        )
+
+
 def _with_shared_intrinsics(images: ImageSet, shared: bool) -> ImageSet:
     if shared:
         return images
@@ -221,6 +308,7 @@ def run_pipeline(
     Raises ReconstructionError when too few images can be registered.
     """
     stages = _Stages(progress)
+    warnings: list[str] = []
     images = _with_shared_intrinsics(images, config.shared_intrinsics)
     n = len(images)
     with stages.stage("windows"):
@@ -273,11 +361,37 @@ def run_pipeline(
             )
             ref_config = replace(ref_config, ba=ba)
         inlier_tracks, kept = tracks.subset_with_index(pos.inlier_observations)
-        ref = refine(pos.poses, cameras, images.camera_of_image, pos.points[kept], inlier_tracks, ref_config)
+        if images.known_cameras is not None:
+            ref = refine(pos.poses, cameras, images.camera_of_image, pos.points[kept], inlier_tracks, ref_config)
+        else:
+
+            def start(cams: Cameras):
+                if np.array_equal(cams.params, cameras.params):
+                    return pos.poses, pos.points[kept], inlier_tracks
+                p = global_positioning(
+                    rot.rotations, rot.registered, tracks, cams, images.camera_of_image, config.positioning
+                )
+                t, k = tracks.subset_with_index(p.inlier_observations)
+                return p.poses, p.points[k], t
+
+            ref, decision = select_intrinsics(
+                start,
+                cameras,
+                images.camera_of_image,
+                ref_config,
+                _focal_from_pairs(images, matches, predictions),
+                config.intrinsics_selection,
+            )
+            warnings += [f"intrinsics: {r}" for r in decision.reasons]
         if config.refine_principal_point and images.known_cameras is None:
             ref = _with_principal_point(
                 ref, images.camera_of_image, ref_config.ba, config.principal_point_max_offset
             )
+        ref, lost = _unregister_unsupported(ref, images, config)
+        warnings += [f"{images.names[i]} unregistered after refinement: {why}" for i, why in lost.items()]
+        for w in warnings:
+            logger.warning(w)
+        _check_result(ref, images, config)
     priors: dict[int, FramePrior] = {}
     for p in predictions:
         priors.update({f: fp for f, fp in p.priors.items() if fp.depth is not None})
@@ -296,7 +410,7 @@ def run_pipeline(
             recon = replace(recon, dense=align_dense_depth(recon, priors, config.depth))
     peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # KiB on Linux
     dropped = [images.names[i] for i in range(n) if not recon.poses.registered[i]]
-    return PipelineResult(recon, images, plan, stages.timings, peak_mb, dropped)
+    return PipelineResult(recon, images, plan, stages.timings, peak_mb, dropped, warnings=warnings)
 
 
 def load_images(image_dir: Path, config: PipelineConfig) -> ImageSet:

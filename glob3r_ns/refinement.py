@@ -154,6 +154,13 @@ def refine(
             points = np.array(points)
             sub, sub_old = tracks.subset_with_index(lost[tracks.point_ids])
             points[sub_old] = triangulate_tracks(poses, cameras, camera_of_image, sub)
+        finite = np.isfinite(points).all(1)
+        if not finite.all():
+            # a ray that cannot be formed (a distortion that does not invert there) or a singular
+            # intersection: the point is dropped rather than handed to the next adjustment as NaN
+            log.warning("refine: dropped %d points that did not triangulate to finite positions", int((~finite).sum()))
+            tracks, old = tracks.subset_with_index(finite[tracks.point_ids])
+            points, point_index, lost = points[old], point_index[old], lost[old]
         log.info(
             "refine: round at %.2f px kept %d observations of %d points (cost %.4g -> %.4g)",
             threshold,

@@ -1,0 +1,300 @@
+"""Which intrinsics a capture determines, and whether a reconstruction's cameras are plausible.
+
+Why. Self-calibration from fundamental matrices is ill-posed when the optical axes of the pairs
+(nearly) meet or coincide: an orbit around an object, and forward motion, where the epipoles sit
+near the image centre (``calibration`` then returns the prior ``1.2 * max(w, h)``). Bundle
+adjustment over forward motion does not pin the focal down either: a focal change is traded
+against depth along the viewing direction and against k1. Measured on ``kitti_short_straight``
+(1024x309, true focal 591 px) with everything free from the prior 1229 px, the focal falls to
+836 px while k1 runs to 13.6 (the distortion then no longer inverts, re-triangulation returns NaN
+points and the final cost is NaN); with k1 held the focal still drifts (755 px from 1229, 345 px
+from 760, lower costs on fewer inlier observations: the truth keeps 9440 observations within 2 px,
+the drifted fits about 7000).
+
+What. ``select_intrinsics`` decides per capture, by comparing fits (model selection on the
+inliers, not on a constant fitted to a set):
+
+1. the focal prior: when the pairs did not determine the focal, a few focal hypotheses (factors of
+   the prior) are each placed by global positioning and adjusted with the intrinsics held; the one
+   that keeps the most observations within the refinement's final threshold is the prior;
+2. free against held: the refinement runs with the intrinsics free and with them held at the
+   prior. The free fit is taken only when its camera is plausible (``camera_problems``: finite, a
+   focal within a broad range, a distortion that keeps the projection monotonic over the image)
+   and it keeps at least ``(1 - free_inlier_tolerance)`` of the held fit's inlier observations: a
+   parameter the data determine explains more observations when freed, one they do not lets the
+   adjustment trade it for structure and loses inliers. When the fully free camera is implausible,
+   the focal alone is freed (distortion held at its prior) before falling back to the held fit.
+
+``image_problems`` re-checks every registered image after refinement (enough inlier observations,
+a well-conditioned pose) so that an image whose observations were all removed as outliers is
+unregistered instead of being reported at a wrong pose.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from glob3r_ns.bundle_adjustment import BAConfig
+from glob3r_ns.refinement import RefineConfig, RefineResult, refine
+from glob3r_ns.types import Cameras, Poses, Tracks
+
+__all__ = [
+    "IntrinsicsConfig",
+    "IntrinsicsDecision",
+    "camera_problems",
+    "corner_radius",
+    "distortion_problem",
+    "image_problems",
+    "select_intrinsics",
+]
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class IntrinsicsConfig:
+    """Options of ``select_intrinsics`` and of the plausibility checks."""
+
+    focal_hypotheses: tuple[float, ...] = (0.5, 0.71, 1.0, 1.41, 2.0)
+    """Factors of the prior focal tried when the pairs do not determine the focal (a factor of 4
+    in steps of sqrt(2): the refinement then recovers the focal from within ~20 %, or holds it)."""
+    free_inlier_tolerance: float = 0.02
+    """The free fit is taken when it keeps at least (1 - this) of the held fit's inlier observations."""
+    min_focal_factor: float = 0.05
+    """Smallest plausible focal, times max(width, height) (a 170 degree field of view)."""
+    max_focal_factor: float = 20.0
+    """Largest plausible focal, times max(width, height) (a 3 degree field of view)."""
+    max_radial_change: float = 0.5
+    """Largest relative change of the radius by radial distortion inside the image (a SIMPLE_RADIAL
+    or RADIAL camera bending the corners by more is a fisheye and needs a fisheye model)."""
+    min_observations: int = 15
+    """A registered image needs at least this many inlier observations after refinement (COLMAP's
+    min_num_matches)."""
+    min_pose_condition: float = 1e-3
+    """Smallest accepted ratio of the smallest to the largest singular value of an image's pose
+    Jacobian (translation scaled by the median depth of its points)."""
+
+
+@dataclass(frozen=True)
+class IntrinsicsDecision:
+    """What ``select_intrinsics`` chose and why.
+
+    prior_focal: (C,) focal the held fit used; freed: names of the parameters left free
+    ('focal', 'distortion'); kept: inlier observations of each fit tried (name -> count);
+    reasons: one line per rejected fit.
+    """
+
+    prior_focal: np.ndarray
+    freed: tuple[str, ...]
+    kept: dict[str, int]
+    reasons: tuple[str, ...]
+
+
+def corner_radius(params: np.ndarray, size: np.ndarray) -> float:
+    """Largest radius of the four image corners in normalised (distorted) coordinates.
+
+    params: (8,) OpenCV layout; size: (2,) width, height in pixels (corners at 0 and w, h).
+    """
+    fx, fy, cx, cy = params[:4]
+    w, h = float(size[0]), float(size[1])
+    x = (np.array([0.0, w]) - cx) / fx
+    y = (np.array([0.0, h]) - cy) / fy
+    return float(np.sqrt(np.max(x[:, None] ** 2 + y[None, :] ** 2)))
+
+
+def distortion_problem(params: np.ndarray, size: np.ndarray, max_radial_change: float = 0.5) -> str | None:
+    """None when the radial distortion of ``params`` is plausible over the image, else why not.
+
+    Plausible: over undistorted radii up to the one that reaches the image corner, the radial map
+    ``g(r) = r (1 + k1 r^2 + k2 r^4)`` keeps rising (``g' > 0``: the projection is monotonic, so
+    every pixel has one ray and undistortion converges) and changes the radius by at most
+    ``max_radial_change`` of itself.
+    """
+    k1, k2 = float(params[4]), float(params[5])
+    if k1 == 0.0 and k2 == 0.0:
+        return None
+    rc = corner_radius(params, size)
+    r = np.linspace(0.0, rc / (1.0 - max_radial_change), 256)[1:]
+    r2 = r * r
+    slope = 1.0 + 3.0 * k1 * r2 + 5.0 * k2 * r2 * r2
+    change = np.abs(k1 * r2 + k2 * r2 * r2)
+    inside = r * (1.0 + k1 * r2 + k2 * r2 * r2) <= rc  # undistorted radii that land inside the image
+    inside[0] = True
+    if np.any(slope[inside] <= 0.0):
+        return f"distortion k1={k1:.4g}, k2={k2:.4g} folds the projection inside the image"
+    if np.any(change[inside] > max_radial_change):
+        return (
+            f"distortion k1={k1:.4g}, k2={k2:.4g} moves the image corners by more than "
+            f"{max_radial_change:.0%} of their radius (corner radius {rc:.3f})"
+        )
+    return None
+
+
+def camera_problems(cameras: Cameras, config: IntrinsicsConfig = IntrinsicsConfig()) -> list[str]:
+    """One line per implausible camera of ``cameras`` (empty when all are plausible): non-finite
+    parameters, a focal outside [min, max]_focal_factor * max side, a principal point outside the
+    image, or a distortion ``distortion_problem`` rejects."""
+    out = []
+    for c in range(cameras.num_cameras):
+        p, size = cameras.params[c], cameras.sizes[c]
+        scale = float(max(size))
+        if not np.all(np.isfinite(p)):
+            out.append(f"camera {c}: non-finite intrinsics {np.round(p, 4).tolist()}")
+            continue
+        for f in p[:2]:
+            if not config.min_focal_factor * scale <= f <= config.max_focal_factor * scale:
+                out.append(f"camera {c}: focal {f:.1f} px outside the plausible range for a {scale:.0f} px image")
+                break
+        if not (0.0 <= p[2] <= size[0] and 0.0 <= p[3] <= size[1]):
+            out.append(f"camera {c}: principal point ({p[2]:.1f}, {p[3]:.1f}) outside the image")
+        why = distortion_problem(p, size, config.max_radial_change)
+        if why is not None:
+            out.append(f"camera {c}: {why}")
+    return out
+
+
+def image_problems(
+    poses: Poses,
+    cameras: Cameras,
+    camera_of_image: np.ndarray,
+    points: np.ndarray,
+    tracks: Tracks,
+    inlier: np.ndarray,
+    config: IntrinsicsConfig = IntrinsicsConfig(),
+) -> dict[int, str]:
+    """Registered images that a refined reconstruction does not support: image -> why.
+
+    inlier: (O,) bool, the observations of ``tracks`` that the refinement kept as inliers. An image
+    fails with fewer than ``min_observations`` inliers, with a non-finite pose, or with a pose
+    Jacobian (of its inlier observations, points held, translation scaled by their median depth)
+    whose singular values span more than 1 / ``min_pose_condition`` (the observations do not fix
+    all 6 degrees of freedom, e.g. all on a line or a few pixels apart).
+    """
+    out: dict[int, str] = {}
+    registered = np.flatnonzero(poses.registered)
+    counts = np.bincount(tracks.image_ids[inlier], minlength=poses.R.shape[0])
+    for i in registered:
+        R, t = poses.R[i], poses.t[i]
+        if not (np.all(np.isfinite(R)) and np.all(np.isfinite(t))):
+            out[int(i)] = "non-finite pose"
+            continue
+        if counts[i] < config.min_observations:
+            out[int(i)] = f"{counts[i]} inlier observations after refinement (< {config.min_observations})"
+            continue
+        obs = np.flatnonzero(inlier & (tracks.image_ids == i))
+        X = points[tracks.point_ids[obs]] @ R.T + t  # (n, 3) camera coordinates
+        p = cameras.params[int(camera_of_image[i])]
+        z = X[:, 2]
+        if np.median(z) <= 0 or not np.all(np.isfinite(X)):
+            out[int(i)] = "its points are behind the camera"
+            continue
+        depth = float(np.median(np.abs(z)))
+        x, y = X[:, 0] / z, X[:, 1] / z
+        # pinhole Jacobian of the pixel (u, v) wrt camera coordinates, times d Xc / d (w, t)
+        Jx = np.zeros((obs.shape[0], 2, 3))
+        Jx[:, 0, 0], Jx[:, 0, 2] = p[0] / z, -p[0] * x / z
+        Jx[:, 1, 1], Jx[:, 1, 2] = p[1] / z, -p[1] * y / z
+        skew = np.zeros((obs.shape[0], 3, 3))  # d Xc / d w = -[Xc]_x
+        skew[:, 0, 1], skew[:, 0, 2], skew[:, 1, 2] = X[:, 2], -X[:, 1], X[:, 0]
+        skew[:, 1, 0], skew[:, 2, 0], skew[:, 2, 1] = -X[:, 2], X[:, 1], -X[:, 0]
+        J = np.concatenate([Jx @ skew, Jx * depth], 2).reshape(-1, 6)
+        s = np.linalg.svd(J, compute_uv=False)
+        cond = s[-1] / max(s[0], 1e-300)
+        if not cond >= config.min_pose_condition:
+            out[int(i)] = f"ill-conditioned pose (singular value ratio {cond:.2g} < {config.min_pose_condition:g})"
+    return out
+
+
+def _held(ba: BAConfig) -> BAConfig:
+    return replace(ba, refine_focal=False, refine_principal_point=False, refine_distortion=False)
+
+
+def _kept(ref: RefineResult, threshold: float) -> int:
+    """Observations of a refinement in registered images within ``threshold`` pixels."""
+    e = ref.reprojection_error
+    return int(np.sum(np.isfinite(e) & (e <= threshold)))
+
+
+def select_intrinsics(
+    start: Callable[[Cameras], tuple[Poses, np.ndarray, Tracks]],
+    cameras: Cameras,
+    camera_of_image: np.ndarray,
+    refine_config: RefineConfig,
+    focal_from_pairs: bool,
+    config: IntrinsicsConfig = IntrinsicsConfig(),
+) -> tuple[RefineResult, IntrinsicsDecision]:
+    """Refine with the intrinsics the capture determines (module docstring).
+
+    start: cameras -> (poses, points (P, 3), tracks) of a global positioning with those cameras
+        (the tracks' observations are the positioning's inliers, points indexed by them).
+    cameras: the prior cameras; focal_from_pairs: the prior focal was estimated from the pairs
+        (else it is an uninformed default and hypotheses around it are tried).
+    refine_config: the refinement's options with everything the caller wants free, free.
+    Returns the chosen refinement and the decision.
+    """
+    threshold = float(refine_config.max_error_px[-1]) if refine_config.max_error_px else np.inf
+    held_config = replace(refine_config, ba=_held(refine_config.ba))
+    kept: dict[str, int] = {}
+    reasons: list[str] = []
+    best: tuple[int, Cameras, RefineResult, tuple] | None = None
+    factors = (1.0,) if focal_from_pairs else config.focal_hypotheses
+    for factor in factors:
+        cams = replace(cameras, params=np.array(cameras.params))
+        cams.params[:, :2] *= factor
+        poses, points, tracks = start(cams)
+        if poses.registered.sum() < 2:
+            continue
+        # scoring needs the inliers only: the rounds' looser adjustments, no final one (the
+        # chosen hypothesis is refined again below, held and free)
+        ref = refine(poses, cams, camera_of_image, points, tracks, replace(held_config, final_ba=False))
+        n = _kept(ref, threshold)
+        kept[f"held at {cams.params[0, 0]:.1f} px"] = n
+        if best is None or n > best[0]:
+            best = (n, cams, ref, (poses, points, tracks))
+    if best is None:  # no hypothesis placed two images: let the caller report it
+        poses, points, tracks = start(cameras)
+        return refine(poses, cameras, camera_of_image, points, tracks, refine_config), IntrinsicsDecision(
+            cameras.params[:, 0].copy(), (), kept, ("no focal hypothesis registered two images",)
+        )
+    n_held, cams, held_ref, (poses, points, tracks) = best
+    if len(factors) > 1:  # the hypothesis was scored without its final adjustment
+        held_ref = refine(poses, cams, camera_of_image, points, tracks, held_config)
+        n_held = kept["held"] = _kept(held_ref, threshold)
+    ba = refine_config.ba
+    trials = []
+    if ba.refine_focal or ba.refine_distortion or ba.refine_principal_point:
+        trials.append(("free", refine_config))
+        if ba.refine_distortion and ba.refine_focal:
+            trials.append(("focal only", replace(refine_config, ba=replace(ba, refine_distortion=False))))
+    chosen, freed = held_ref, ()
+    for name, cfg in trials:
+        ref = refine(poses, cams, camera_of_image, points, tracks, cfg)
+        n = _kept(ref, threshold)
+        kept[name] = n
+        problems = camera_problems(ref.cameras, config)
+        if problems:
+            reasons.append(f"{name} fit rejected: " + "; ".join(problems))
+            continue
+        if n < (1.0 - config.free_inlier_tolerance) * n_held:
+            reasons.append(f"{name} fit rejected: {n} inlier observations against {n_held} held")
+            continue
+        chosen = ref
+        freed = tuple(
+            x
+            for x, on in (("focal", cfg.ba.refine_focal), ("distortion", cfg.ba.refine_distortion))
+            if on
+        )
+        break
+    decision = IntrinsicsDecision(cams.params[:, 0].copy(), freed, kept, tuple(reasons))
+    log.info(
+        "intrinsics: prior focal %s px, freed %s; inlier observations %s%s",
+        np.round(decision.prior_focal, 1).tolist(),
+        list(freed) or "nothing",
+        kept,
+        "".join(f"; {r}" for r in reasons),
+    )
+    return chosen, decision
