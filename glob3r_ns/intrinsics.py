@@ -248,9 +248,10 @@ def select_intrinsics(
         poses, points, tracks = start(cams)
         if poses.registered.sum() < 2:
             continue
-        # scoring needs the inliers only: the rounds' looser adjustments, no final one (the
+        # scoring needs the inliers only: the first round's looser adjustment, no final one (the
         # chosen hypothesis is refined again below, held and free)
-        ref = refine(poses, cams, camera_of_image, points, tracks, replace(held_config, final_ba=False))
+        score_config = replace(held_config, max_error_px=held_config.max_error_px[:1], final_ba=False)
+        ref = refine(poses, cams, camera_of_image, points, tracks, score_config)
         n = _kept(ref, threshold)
         kept[f"held at {cams.params[0, 0]:.1f} px"] = n
         if best is None or n > best[0]:
