@@ -64,6 +64,10 @@ class IntrinsicsConfig:
     in steps of sqrt(2): the refinement then recovers the focal from within ~20 %, or holds it)."""
     free_inlier_tolerance: float = 0.02
     """The free fit is taken when it keeps at least (1 - this) of the held fit's inlier observations."""
+    max_focal_spread: float = 0.03
+    """When the prior focal is an uninformed hypothesis, the focal is freed only if the adjustments
+    from the two best hypotheses (a factor sqrt(2) apart) reach focals within this log-ratio (3 %):
+    the same minimum, not two points of a flat valley."""
     min_focal_factor: float = 0.05
     """Smallest plausible focal, times max(width, height) (a 170 degree field of view)."""
     max_focal_factor: float = 20.0
@@ -241,6 +245,7 @@ def select_intrinsics(
     kept: dict[str, int] = {}
     reasons: list[str] = []
     best: tuple[int, Cameras, RefineResult, tuple] | None = None
+    second: tuple[int, Cameras, RefineResult, tuple] | None = None
     factors = (1.0,) if focal_from_pairs else config.focal_hypotheses
     for factor in factors:
         cams = replace(cameras, params=np.array(cameras.params))
@@ -255,7 +260,9 @@ def select_intrinsics(
         n = _kept(ref, threshold)
         kept[f"held at {cams.params[0, 0]:.1f} px"] = n
         if best is None or n > best[0]:
-            best = (n, cams, ref, (poses, points, tracks))
+            best, second = (n, cams, ref, (poses, points, tracks)), best
+        elif second is None or n > second[0]:
+            second = (n, cams, ref, (poses, points, tracks))
     if best is None:  # no hypothesis placed two images: let the caller report it
         poses, points, tracks = start(cameras)
         return refine(poses, cameras, camera_of_image, points, tracks, refine_config), IntrinsicsDecision(
@@ -283,6 +290,21 @@ def select_intrinsics(
         if n < (1.0 - config.free_inlier_tolerance) * n_held:
             reasons.append(f"{name} fit rejected: {n} inlier observations against {n_held} held")
             continue
+        if cfg.ba.refine_focal and second is not None:
+            # an uninformed prior: the focal is determined when the adjustment reaches it from the
+            # runner-up hypothesis too; along a flat direction (forward motion) it stays near its start
+            other = refine(
+                second[3][0], second[1], camera_of_image, second[3][1], second[3][2], cfg
+            )
+            f_a, f_b = ref.cameras.params[:, 0], other.cameras.params[:, 0]
+            spread = float(np.max(np.abs(np.log(f_a / f_b))))
+            kept[f"{name} from {second[1].params[0, 0]:.1f} px"] = _kept(other, threshold)
+            if not spread <= config.max_focal_spread:
+                reasons.append(
+                    f"{name} fit rejected: the focal is not determined (from {cams.params[0, 0]:.1f} px it "
+                    f"reaches {f_a[0]:.1f} px, from {second[1].params[0, 0]:.1f} px {f_b[0]:.1f} px)"
+                )
+                continue
         chosen = ref
         freed = tuple(
             x

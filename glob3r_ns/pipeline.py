@@ -383,10 +383,15 @@ def run_pipeline(
                 config.intrinsics_selection,
             )
             warnings += [f"intrinsics: {r}" for r in decision.reasons]
-        if config.refine_principal_point and images.known_cameras is None:
-            ref = _with_principal_point(
-                ref, images.camera_of_image, ref_config.ba, config.principal_point_max_offset
+            # what the capture does not determine stays held; the principal point is freed only
+            # beside a determined focal
+            ba_pp = replace(
+                ref_config.ba,
+                refine_focal="focal" in decision.freed,
+                refine_distortion="distortion" in decision.freed,
             )
+            if config.refine_principal_point and "focal" in decision.freed:
+                ref = _with_principal_point(ref, images.camera_of_image, ba_pp, config.principal_point_max_offset)
         ref, lost = _unregister_unsupported(ref, images, config)
         warnings += [f"{images.names[i]} unregistered after refinement: {why}" for i, why in lost.items()]
         for w in warnings:

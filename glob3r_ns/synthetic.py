@@ -21,7 +21,7 @@ at +0.5 (the centre of pixel (col, row) is (col + 0.5, row + 0.5)); the camera i
 SIMPLE_RADIAL, ``[f, f, W/2, H/2, k1, 0, 0, 0]``, and the distortion is applied in rendering:
 pixel (u, v) sees the ray through ``undistort((u - cx) / f, (v - cy) / f)``.
 
-Names: ordered trajectories ('orbit', 'walk') are named ``frame_00000.png, ...`` and the
+Names: ordered trajectories (all but 'random') are named ``frame_00000.png, ...`` and the
 unordered 'random' set ``view_0.png, ...``, which ``image_io.detect_ordered`` classifies as a
 sequence and as a set respectively.
 """
@@ -57,8 +57,10 @@ class SyntheticConfig:
     k1: float = 0.0
     """Radial distortion applied in rendering (OpenCV k1); it must stay invertible over the image (at
     the default focal: -0.25 <= k1 <= 0.3), else render_scene raises ValueError."""
-    trajectory: Literal["orbit", "walk", "random", "rotation"] = "orbit"
+    trajectory: Literal["orbit", "walk", "forward", "random", "rotation"] = "orbit"
     """'orbit': ordered arc around the objects; 'walk': ordered forward walk towards the wall;
+    'forward': ordered straight drive towards the wall, looking along the direction of travel
+    (the epipoles sit at the image centre: self-calibration from pairs is degenerate);
     'random': unordered views scattered in front of the scene, looking at it; 'rotation': an
     ordered pan from one fixed centre (pure rotation, a degenerate case for SfM)."""
     arc_deg: float = 100.0
@@ -78,7 +80,7 @@ class SyntheticScene:
     images: N arrays (H, W, 3) uint8 RGB. depths: N arrays (H, W) float32 z-depth in metres
     (0 where the ray sees the sky). names: N file names (``frame_00000.png`` / ``view_0.png``).
     poses: cam_from_world, OpenCV axes. cameras: one SIMPLE_RADIAL camera shared by all views.
-    ordered: whether the views form a sequence (trajectory 'orbit' or 'walk').
+    ordered: whether the views form a sequence (every trajectory but 'random').
     primitives: the analytic surfaces (internal types), used by ``world_points``.
     """
 
@@ -457,6 +459,11 @@ def _trajectory(config: SyntheticConfig, rng: np.random.Generator) -> tuple[np.n
             target = np.array([0.4 * np.sin(2.0 * np.pi * u + 1.0), 3.0, 0.9])
             R, t = look_at(c, target)
             Rs.append(R), ts.append(t)
+    elif config.trajectory == "forward":
+        for u in np.linspace(0.0, 1.0, n):
+            c = np.array([0.3, -9.0 + 4.0 * u, 1.4])
+            R, t = look_at(c, c + np.array([0.0, 1.0, -0.08]))
+            Rs.append(R), ts.append(t)
     elif config.trajectory == "random":
         for _ in range(n):
             az = np.radians(rng.uniform(-70.0, 70.0))
@@ -473,7 +480,7 @@ def _trajectory(config: SyntheticConfig, rng: np.random.Generator) -> tuple[np.n
             Rs.append(R), ts.append(t)
     else:
         raise ValueError(
-            f"trajectory must be 'orbit', 'walk', 'random' or 'rotation', got {config.trajectory!r}"
+            f"trajectory must be 'orbit', 'walk', 'forward', 'random' or 'rotation', got {config.trajectory!r}"
         )
     return np.stack(Rs), np.stack(ts)
 
@@ -501,9 +508,9 @@ def _camera_rays(params: np.ndarray, width: int, height: int, ss: int) -> np.nda
 
 def render_scene(config: SyntheticConfig = SyntheticConfig()) -> SyntheticScene:
     """Build the scene from ``config.seed`` and render every view (about 0.1 s per 320x240 view)."""
-    if config.trajectory not in ("orbit", "walk", "random", "rotation"):
+    if config.trajectory not in ("orbit", "walk", "forward", "random", "rotation"):
         raise ValueError(
-            f"trajectory must be 'orbit', 'walk', 'random' or 'rotation', got {config.trajectory!r}"
+            f"trajectory must be 'orbit', 'walk', 'forward', 'random' or 'rotation', got {config.trajectory!r}"
         )
     if config.num_images < 1 or config.width < 8 or config.height < 8 or config.supersample < 1:
         raise ValueError(
