@@ -27,7 +27,13 @@ from collections.abc import Sequence
 import numpy as np
 from scipy.optimize import minimize_scalar
 
-__all__ = ["calibration_matrix", "estimate_shared_focal", "focal_cost", "focal_is_determined", "informative_pairs"]
+__all__ = [
+    "calibration_matrix",
+    "estimate_shared_focal",
+    "focal_cost",
+    "focal_is_determined",
+    "informative_pairs",
+]
 
 
 def calibration_matrix(f: float, width: int, height: int) -> np.ndarray:

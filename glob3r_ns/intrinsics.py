@@ -126,8 +126,10 @@ def distortion_problem(params: np.ndarray, size: np.ndarray, max_radial_change: 
     r2 = r * r
     slope = 1.0 + 3.0 * k1 * r2 + 5.0 * k2 * r2 * r2
     change = np.abs(k1 * r2 + k2 * r2 * r2)
-    inside = r * (1.0 + k1 * r2 + k2 * r2 * r2) <= rc  # undistorted radii that land inside the image
-    inside[0] = True
+    # the undistorted radii up to the first that lands on the corner radius (a fold before it
+    # means some pixels near the corners see no ray, or two)
+    inside = np.cumprod(r * (1.0 + k1 * r2 + k2 * r2 * r2) <= rc).astype(bool)
+    inside[: min(2, inside.shape[0])] = True
     if np.any(slope[inside] <= 0.0):
         return f"distortion k1={k1:.4g}, k2={k2:.4g} folds the projection inside the image"
     if np.any(change[inside] > max_radial_change):
@@ -151,7 +153,9 @@ def camera_problems(cameras: Cameras, config: IntrinsicsConfig = IntrinsicsConfi
             continue
         for f in p[:2]:
             if not config.min_focal_factor * scale <= f <= config.max_focal_factor * scale:
-                out.append(f"camera {c}: focal {f:.1f} px outside the plausible range for a {scale:.0f} px image")
+                out.append(
+                    f"camera {c}: focal {f:.1f} px outside the plausible range for a {scale:.0f} px image"
+                )
                 break
         if not (0.0 <= p[2] <= size[0] and 0.0 <= p[3] <= size[1]):
             out.append(f"camera {c}: principal point ({p[2]:.1f}, {p[3]:.1f}) outside the image")
@@ -209,7 +213,9 @@ def image_problems(
         s = np.linalg.svd(J, compute_uv=False)
         cond = s[-1] / max(s[0], 1e-300)
         if not cond >= config.min_pose_condition:
-            out[int(i)] = f"ill-conditioned pose (singular value ratio {cond:.2g} < {config.min_pose_condition:g})"
+            out[int(i)] = (
+                f"ill-conditioned pose (singular value ratio {cond:.2g} < {config.min_pose_condition:g})"
+            )
     return out
 
 
@@ -293,9 +299,7 @@ def select_intrinsics(
         if cfg.ba.refine_focal and second is not None:
             # an uninformed prior: the focal is determined when the adjustment reaches it from the
             # runner-up hypothesis too; along a flat direction (forward motion) it stays near its start
-            other = refine(
-                second[3][0], second[1], camera_of_image, second[3][1], second[3][2], cfg
-            )
+            other = refine(second[3][0], second[1], camera_of_image, second[3][1], second[3][2], cfg)
             f_a, f_b = ref.cameras.params[:, 0], other.cameras.params[:, 0]
             spread = float(np.max(np.abs(np.log(f_a / f_b))))
             kept[f"{name} from {second[1].params[0, 0]:.1f} px"] = _kept(other, threshold)
@@ -307,9 +311,7 @@ def select_intrinsics(
                 continue
         chosen = ref
         freed = tuple(
-            x
-            for x, on in (("focal", cfg.ba.refine_focal), ("distortion", cfg.ba.refine_distortion))
-            if on
+            x for x, on in (("focal", cfg.ba.refine_focal), ("distortion", cfg.ba.refine_distortion)) if on
         )
         break
     decision = IntrinsicsDecision(cams.params[:, 0].copy(), freed, kept, tuple(reasons))

@@ -233,11 +233,22 @@ def _focal_from_pairs(images: ImageSet, matches: list, predictions: list[WindowP
 def _unregister_unsupported(ref: RefineResult, images: ImageSet, config: PipelineConfig):
     """``ref`` with the registered images that ``intrinsics.image_problems`` rejects unregistered
     (their observations removed, points left with fewer than two dropped); and image -> why."""
+    if ref.tracks.num_observations == 0:
+        # no point survived (pure rotation: every triangulation angle is below the refinement's
+        # minimum): the poses are rotation averaging's alone and there is nothing to check them by
+        logger.warning("no 3D point survived refinement: the poses rest on rotation averaging alone")
+        return ref, {}
     threshold = config.refinement.max_error_px[-1] if config.refinement.max_error_px else np.inf
     e = ref.reprojection_error
     inlier = np.isfinite(e) & (e <= threshold)
     lost = image_problems(
-        ref.poses, ref.cameras, images.camera_of_image, ref.points, ref.tracks, inlier, config.intrinsics_selection
+        ref.poses,
+        ref.cameras,
+        images.camera_of_image,
+        ref.points,
+        ref.tracks,
+        inlier,
+        config.intrinsics_selection,
     )
     if not lost:
         return ref, lost
@@ -362,7 +373,9 @@ def run_pipeline(
             ref_config = replace(ref_config, ba=ba)
         inlier_tracks, kept = tracks.subset_with_index(pos.inlier_observations)
         if images.known_cameras is not None:
-            ref = refine(pos.poses, cameras, images.camera_of_image, pos.points[kept], inlier_tracks, ref_config)
+            ref = refine(
+                pos.poses, cameras, images.camera_of_image, pos.points[kept], inlier_tracks, ref_config
+            )
         else:
 
             def start(cams: Cameras):
@@ -391,7 +404,9 @@ def run_pipeline(
                 refine_distortion="distortion" in decision.freed,
             )
             if config.refine_principal_point and "focal" in decision.freed:
-                ref = _with_principal_point(ref, images.camera_of_image, ba_pp, config.principal_point_max_offset)
+                ref = _with_principal_point(
+                    ref, images.camera_of_image, ba_pp, config.principal_point_max_offset
+                )
         ref, lost = _unregister_unsupported(ref, images, config)
         warnings += [f"{images.names[i]} unregistered after refinement: {why}" for i, why in lost.items()]
         for w in warnings:

@@ -158,7 +158,9 @@ def refine(
         if not finite.all():
             # a ray that cannot be formed (a distortion that does not invert there) or a singular
             # intersection: the point is dropped rather than handed to the next adjustment as NaN
-            log.warning("refine: dropped %d points that did not triangulate to finite positions", int((~finite).sum()))
+            log.warning(
+                "refine: dropped %d points that did not triangulate to finite positions", int((~finite).sum())
+            )
             tracks, old = tracks.subset_with_index(finite[tracks.point_ids])
             points, point_index, lost = points[old], point_index[old], lost[old]
         log.info(

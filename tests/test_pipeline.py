@@ -120,9 +120,9 @@ def test_pure_rotation_gives_correct_rotations(tmp_path):
     write_scene(scene, tmp_path)
     result = reconstruct(tmp_path / "images", None, PipelineConfig())
     rec = result.reconstruction
-    assert rec.num_registered >= 6
+    assert rec.num_registered == 8
     m = _score(result, tmp_path / "transforms.json")
-    assert m.rra5 >= 0.9, m
+    assert m.rra1 == 1.0 and m.focal_error < 0.01, m  # measured: every pair within 1 deg, focal 0.08 %
 
 
 @pytest.mark.realdata

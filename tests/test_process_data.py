@@ -440,5 +440,7 @@ def test_demo_without_data_prints_pose_error(tmp_path, capsys):
     metrics = cmd._demo()
     text = capsys.readouterr().out
     assert "Pose error against the known cameras" in text and "ns-train nerfacto --data" in text
-    assert metrics.num_registered >= 6 and metrics.rra1 > 0.5  # rotations within 1 degree for most pairs
+    # an exact scene: every image registers; measured RRA@1 0.93, RRA@5 1.0, AUC@30 0.973 (margin for noise)
+    assert metrics.num_registered == metrics.num_images == 8
+    assert metrics.rra1 >= 0.85 and metrics.rra5 == 1.0 and metrics.auc30 > 0.95, metrics
     assert (tmp_path / "demo" / "transforms.json").exists()

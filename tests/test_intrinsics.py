@@ -1,0 +1,152 @@
+"""Which intrinsics a capture determines, bounded distortion, and no silent wrong answers."""
+
+from __future__ import annotations
+
+import itertools
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from glob3r_ns.bundle_adjustment import BAConfig, bundle_adjust
+from glob3r_ns.evaluation.ground_truth import load_ground_truth
+from glob3r_ns.evaluation.metrics import pose_metrics
+from glob3r_ns.geometry import rotation_angle_deg
+from glob3r_ns.intrinsics import IntrinsicsConfig, camera_problems, distortion_problem, image_problems
+from glob3r_ns.pipeline import PipelineConfig, reconstruct
+from glob3r_ns.refinement import RefineConfig, refine
+from glob3r_ns.synthetic import SyntheticConfig, render_scene, write_scene
+from glob3r_ns.types import CameraModel, Cameras, Tracks
+from tests.test_bundle_adjustment import make_scene, perturb
+
+torch.set_num_threads(1)
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf])
+def test_bundle_adjustment_from_a_non_finite_cost_is_not_converged(bad):
+    sc = make_scene(8, 30, noise_px=0.5, seed=4)
+    poses, cameras, X = perturb(sc, seed=5)
+    X = X.copy()
+    X[3] = bad  # one point at NaN / infinity: the initial cost is not finite
+    res = bundle_adjust(poses, cameras, sc.camera_of_image, X, sc.tracks, BAConfig())
+    assert not res.converged
+    assert not np.isfinite(res.initial_cost) and res.iterations == 0
+    np.testing.assert_array_equal(res.poses.R, poses.R)  # nothing was changed
+    # the same problem with finite points converges (the flag is not simply always False)
+    X[3] = sc.points[3]
+    assert bundle_adjust(poses, cameras, sc.camera_of_image, X, sc.tracks, BAConfig()).converged
+
+
+def test_distortion_bound_keeps_the_projection_monotonic():
+    size = np.array([1024, 309])
+    # the runaway camera of kitti_short_straight (focal 836 px, k1 = 13.6)
+    assert distortion_problem(np.array([836.0, 836.0, 512.0, 154.5, 13.6, 0, 0, 0]), size) is not None
+    # barrel distortions that fold the projection before the corner (1 + 3 k1 r^2 < 0 first)
+    for k1 in (-1.5, -0.2):
+        folds = distortion_problem(np.array([600.0, 600.0, 512.0, 154.5, k1, 0, 0, 0]), size)
+        assert folds is not None and "folds" in folds
+    # ordinary lenses are accepted
+    for k1 in (-0.1, -0.05, 0.0, 0.1):
+        assert distortion_problem(np.array([600.0, 600.0, 512.0, 154.5, k1, 0, 0, 0]), size) is None
+    # undistortion (pixels_to_rays) converges wherever the bound accepts: round trip at the corner
+    from glob3r_ns.geometry import distort, undistort
+
+    params = np.array([600.0, 600.0, 512.0, 154.5, -0.1, 0, 0, 0])
+    corner = np.array([[-512.0 / 600.0, -154.5 / 600.0]])
+    np.testing.assert_allclose(distort(undistort(corner, params[4:], 200), params[4:]), corner, atol=1e-9)
+
+
+def test_camera_problems_reports_non_finite_and_runaway_cameras():
+    sizes = np.array([[640, 480]] * 4)
+    params = np.zeros((4, 8))
+    params[:, :4] = (500.0, 500.0, 320.0, 240.0)
+    params[1, 0] = np.nan
+    params[2, :2] = 5.0  # a 180-degree field of view on a 640 px image
+    params[3, 4] = 40.0
+    problems = camera_problems(Cameras(params, sizes, CameraModel.SIMPLE_RADIAL))
+    assert [p.split(":")[0] for p in problems] == ["camera 1", "camera 2", "camera 3"]
+    assert camera_problems(Cameras(params[:1], sizes[:1], CameraModel.SIMPLE_RADIAL)) == []
+
+
+def test_image_with_random_matches_is_unregistered_after_refinement():
+    """The matches of one image replaced by random pixels: refinement removes (nearly) all of its
+    observations as outliers; the image must then be unregistered, not kept at a wrong pose."""
+    sc = make_scene(8, 40, views_per_point=5, noise_px=0.5, seed=11)
+    rng = np.random.default_rng(12)
+    uv = sc.tracks.uv.copy()
+    bad = sc.tracks.image_ids == 3
+    uv[bad] = rng.uniform((0, 0), (640, 480), (int(bad.sum()), 2))
+    tracks = Tracks(sc.tracks.image_ids, sc.tracks.point_ids, uv, sc.tracks.confidence, sc.tracks.num_points)
+    poses, cameras, X = perturb(sc, seed=13)
+    ref = refine(poses, cameras, sc.camera_of_image, X, tracks, RefineConfig())
+    assert ref.poses.registered[3]  # refinement alone keeps it registered
+    inlier = np.isfinite(ref.reprojection_error) & (ref.reprojection_error <= 2.0)
+    lost = image_problems(ref.poses, ref.cameras, sc.camera_of_image, ref.points, ref.tracks, inlier)
+    assert list(lost) == [3], lost
+    assert "inlier observations" in lost[3]
+
+    from glob3r_ns.pipeline import _unregister_unsupported
+    from glob3r_ns.types import ImageSet
+
+    images = ImageSet(
+        images=[np.zeros((480, 640, 3), np.uint8)] * 8,
+        names=[f"frame_{i}.png" for i in range(8)],
+        root=Path("."),
+        camera_of_image=np.zeros(8, np.int64),
+        original_sizes=np.array([[640, 480]] * 8),
+        scales=np.ones(8),
+        ordered=True,
+    )
+    out, why = _unregister_unsupported(ref, images, PipelineConfig())
+    assert list(why) == [3]
+    assert not out.poses.registered[3] and out.poses.registered.sum() == 7
+    assert not np.any(out.tracks.image_ids == 3)
+    assert out.reprojection_error.shape == (out.tracks.num_observations,)
+    assert out.points.shape == (out.tracks.num_points, 3)
+    # the other images keep their right poses (relative rotations cam_a_from_cam_b)
+    good = np.flatnonzero(out.poses.registered)
+    for a, b in itertools.pairwise(good):
+        R_rel = out.poses.R[a] @ out.poses.R[b].T
+        R_true = sc.poses.R[a] @ sc.poses.R[b].T
+        assert rotation_angle_deg(R_rel @ R_true.T) < 0.1
+
+
+def test_well_supported_images_pass_the_check():
+    sc = make_scene(8, 40, views_per_point=5, noise_px=0.5, seed=11)
+    inlier = np.ones(sc.tracks.num_observations, bool)
+    assert image_problems(sc.poses, sc.cameras, sc.camera_of_image, sc.points, sc.tracks, inlier) == {}
+    # an image whose inlier observations are all of points on one 3D line: its pose is not fixed
+    # (it may turn about the line), whatever the count; the well-spread images pass
+    obs2 = np.flatnonzero(sc.tracks.image_ids == 2)[:30]
+    inl = sc.tracks.image_ids != 2
+    inl[obs2] = True
+    X = sc.points.copy()
+    line = sc.points[sc.tracks.point_ids[obs2[0]]]
+    X[sc.tracks.point_ids[obs2]] = line + np.linspace(-1.0, 1.0, 30)[:, None] * np.array([0.3, 0.2, 0.1])
+    lost = image_problems(sc.poses, sc.cameras, sc.camera_of_image, X, sc.tracks, inl)
+    assert list(lost) == [2] and "ill-conditioned" in lost[2], lost
+
+
+@pytest.mark.slow
+def test_forward_motion_focal_is_recovered_or_held_never_run_away(tmp_path):
+    """Straight forward motion (epipoles at the image centre): the pairs do not determine the focal
+    and bundle adjustment trades it for depth. The focal must come out right or held at the best
+    hypothesis; every camera finite; poses accurate."""
+    true_f = 200.0
+    scene = render_scene(
+        SyntheticConfig(num_images=12, width=320, height=240, seed=3, trajectory="forward", focal=true_f)
+    )
+    write_scene(scene, tmp_path)
+    result = reconstruct(tmp_path / "images", None, PipelineConfig())
+    rec = result.reconstruction
+    f = rec.cameras.params[0, 0]
+    hypotheses = 1.2 * 320 * np.array(IntrinsicsConfig().focal_hypotheses)
+    nearest = hypotheses[np.argmin(np.abs(np.log(hypotheses / true_f)))]
+    assert abs(f / true_f - 1) < 0.02 or abs(f / nearest - 1) < 1e-9, (f, nearest)
+    assert np.all(np.isfinite(rec.cameras.params)) and abs(rec.cameras.params[0, 4]) < 0.05
+    assert np.isfinite(result.mean_reprojection_error) and result.mean_reprojection_error < 0.5
+    gt = load_ground_truth(tmp_path / "transforms.json")
+    m = pose_metrics(rec.names, rec.poses, gt, focal_pred=rec.cameras.params[rec.camera_of_image, 0])
+    assert m.num_registered == m.num_images == 12
+    assert m.auc30 > 0.97 and m.rra1 == 1.0, m
