@@ -17,7 +17,11 @@ twice that focal. Only informative pairs enter the shared estimate, and when too
 informative (fewer than ``min_informative`` or ``min_informative_fraction`` of them) the focal is
 unobservable from pairs: we return COLMAP's prior ``prior_factor * max(w, h)`` and let bundle
 adjustment, which sees all views at once, free it (measured: from 1.2 * max on the synthetic
-orbit BA converges to the true focal within 0.01 %).
+orbit BA converges to the true focal within 0.01 %). ``focal_is_determined`` tells the caller
+which case it is: forward motion (the epipoles near the image centre, the optical axes nearly
+coincide) is degenerate in the same way, and there bundle adjustment does not determine the focal
+either; ``intrinsics.select_intrinsics`` then tries focal hypotheses and frees the focal only when
+the data pin it down.
 """
 
 from __future__ import annotations

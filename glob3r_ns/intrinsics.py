@@ -24,6 +24,10 @@ inliers, not on a constant fitted to a set):
    parameter the data determine explains more observations when freed, one they do not lets the
    adjustment trade it for structure and loses inliers. When the fully free camera is implausible,
    the focal alone is freed (distortion held at its prior) before falling back to the held fit.
+   From an uninformed prior the freed focal must also be a fixed point: placing the cameras again
+   with it and adjusting once more must leave it within ``max_focal_spread`` (on a synthetic
+   forward drive it drifts 8 % per pass; on ``kitti_short_straight``, whose slight turns fix it,
+   it lands on the true focal).
 
 ``image_problems`` re-checks every registered image after refinement (enough inlier observations,
 a well-conditioned pose) so that an image whose observations were all removed as outliers is
@@ -64,10 +68,11 @@ class IntrinsicsConfig:
     in steps of sqrt(2): the refinement then recovers the focal from within ~20 %, or holds it)."""
     free_inlier_tolerance: float = 0.02
     """The free fit is taken when it keeps at least (1 - this) of the held fit's inlier observations."""
-    max_focal_spread: float = 0.03
-    """When the prior focal is an uninformed hypothesis, the focal is freed only if the adjustments
-    from the two best hypotheses (a factor sqrt(2) apart) reach focals within this log-ratio (3 %):
-    the same minimum, not two points of a flat valley."""
+    max_focal_spread: float = 0.02
+    """When the prior focal is an uninformed hypothesis, the focal is freed only if placing the
+    cameras again with the freed focal and adjusting once more moves it by less than this
+    log-ratio (2 %): a fixed point, not a step along a flat valley (measured on a synthetic forward
+    drive: 8 % per pass)."""
     min_focal_factor: float = 0.05
     """Smallest plausible focal, times max(width, height) (a 170 degree field of view)."""
     max_focal_factor: float = 20.0
@@ -251,7 +256,6 @@ def select_intrinsics(
     kept: dict[str, int] = {}
     reasons: list[str] = []
     best: tuple[int, Cameras, RefineResult, tuple] | None = None
-    second: tuple[int, Cameras, RefineResult, tuple] | None = None
     factors = (1.0,) if focal_from_pairs else config.focal_hypotheses
     for factor in factors:
         cams = replace(cameras, params=np.array(cameras.params))
@@ -266,9 +270,7 @@ def select_intrinsics(
         n = _kept(ref, threshold)
         kept[f"held at {cams.params[0, 0]:.1f} px"] = n
         if best is None or n > best[0]:
-            best, second = (n, cams, ref, (poses, points, tracks)), best
-        elif second is None or n > second[0]:
-            second = (n, cams, ref, (poses, points, tracks))
+            best = (n, cams, ref, (poses, points, tracks))
     if best is None:  # no hypothesis placed two images: let the caller report it
         poses, points, tracks = start(cameras)
         return refine(poses, cameras, camera_of_image, points, tracks, refine_config), IntrinsicsDecision(
@@ -296,17 +298,20 @@ def select_intrinsics(
         if n < (1.0 - config.free_inlier_tolerance) * n_held:
             reasons.append(f"{name} fit rejected: {n} inlier observations against {n_held} held")
             continue
-        if cfg.ba.refine_focal and second is not None:
-            # an uninformed prior: the focal is determined when the adjustment reaches it from the
-            # runner-up hypothesis too; along a flat direction (forward motion) it stays near its start
-            other = refine(second[3][0], second[1], camera_of_image, second[3][1], second[3][2], cfg)
-            f_a, f_b = ref.cameras.params[:, 0], other.cameras.params[:, 0]
+        if cfg.ba.refine_focal and not focal_from_pairs:
+            # an uninformed prior: the focal is determined when it is a fixed point of placing the
+            # cameras with it and adjusting again; along a flat direction (forward motion) the
+            # adjustment keeps drifting with the bias of the noise instead
+            f_a = ref.cameras.params[:, 0]
+            again = replace(ref.cameras, params=np.array(ref.cameras.params))
+            p2, X2, t2 = start(again)
+            other = refine(p2, again, camera_of_image, X2, t2, cfg) if p2.registered.sum() >= 2 else None
+            f_b = other.cameras.params[:, 0] if other is not None else np.full_like(f_a, np.nan)
             spread = float(np.max(np.abs(np.log(f_a / f_b))))
-            kept[f"{name} from {second[1].params[0, 0]:.1f} px"] = _kept(other, threshold)
             if not spread <= config.max_focal_spread:
                 reasons.append(
                     f"{name} fit rejected: the focal is not determined (from {cams.params[0, 0]:.1f} px it "
-                    f"reaches {f_a[0]:.1f} px, from {second[1].params[0, 0]:.1f} px {f_b[0]:.1f} px)"
+                    f"reaches {f_a[0]:.1f} px, placed and adjusted again from there {f_b[0]:.1f} px)"
                 )
                 continue
         chosen = ref
@@ -323,3 +328,38 @@ def select_intrinsics(
         "".join(f"; {r}" for r in reasons),
     )
     return chosen, decision
+
+
+def relative_poses_for_focal(matches: list, cameras: Cameras, camera_of_image: np.ndarray) -> list:
+    """The pairs' relative poses recomputed from their fundamental matrices with ``cameras``
+    (``E = K_j^T F K_i``, the cheirality-checked decomposition; a pair whose translation was zero
+    (low parallax, the frontend used a homography) gets the rotation of the least-squares
+    homography of its inliers). Pairs without F are returned unchanged. Used when the focal a
+    frontend assumed is replaced by another hypothesis: the rotations depend on it.
+    """
+    import cv2
+
+    from glob3r_ns.geometry import project_to_so3
+
+    out = []
+    for m in matches:
+        if m.F is None:
+            out.append(m)
+            continue
+        Ki, Kj = cameras.K(int(camera_of_image[m.i])), cameras.K(int(camera_of_image[m.j]))
+        if not np.any(m.t_ji):
+            H, _ = cv2.findHomography(m.uv_i, m.uv_j, 0)
+            if H is None:
+                out.append(m)
+                continue
+            M = np.linalg.inv(Kj) @ H @ Ki
+            out.append(replace(m, R_ji=project_to_so3(M if np.linalg.det(M) > 0 else -M)))
+            continue
+        xi = cv2.undistortPoints(m.uv_i.reshape(-1, 1, 2), Ki, np.zeros(4)).reshape(-1, 2)
+        xj = cv2.undistortPoints(m.uv_j.reshape(-1, 1, 2), Kj, np.zeros(4)).reshape(-1, 2)
+        U, _, Vt = np.linalg.svd(Kj.T @ m.F @ Ki)
+        E = U @ np.diag([1.0, 1.0, 0.0]) @ Vt
+        _, R, t, _, _ = cv2.recoverPose(E, xi, xj, np.eye(3), distanceThresh=1e4)
+        t = np.asarray(t, np.float64).ravel()
+        out.append(replace(m, R_ji=np.asarray(R, np.float64), t_ji=t / max(np.linalg.norm(t), 1e-12)))
+    return out

@@ -28,7 +28,13 @@ from glob3r_ns.depth import DepthAlignConfig, align_dense_depth
 from glob3r_ns.frontends import FrontendConfig, make_frontend
 from glob3r_ns.frontends.classical import ClassicalFrontendConfig
 from glob3r_ns.image_io import load_image_set
-from glob3r_ns.intrinsics import IntrinsicsConfig, camera_problems, image_problems, select_intrinsics
+from glob3r_ns.intrinsics import (
+    IntrinsicsConfig,
+    camera_problems,
+    image_problems,
+    relative_poses_for_focal,
+    select_intrinsics,
+)
 from glob3r_ns.positioning import PositioningConfig, global_positioning
 from glob3r_ns.refinement import RefineConfig, RefineResult, refine
 from glob3r_ns.rotation_averaging import RotationAveragingConfig, average_rotations
@@ -381,8 +387,12 @@ def run_pipeline(
             def start(cams: Cameras):
                 if np.array_equal(cams.params, cameras.params):
                     return pos.poses, pos.points[kept], inlier_tracks
+                # the frontend's relative rotations assumed the prior focal: recompute them
+                ms = relative_poses_for_focal(matches, cams, images.camera_of_image)
+                g = build_view_graph(ms, tracks, n)
+                r = average_rotations(g, initial_rotations(g), config.rotation_averaging)
                 p = global_positioning(
-                    rot.rotations, rot.registered, tracks, cams, images.camera_of_image, config.positioning
+                    r.rotations, r.registered, tracks, cams, images.camera_of_image, config.positioning
                 )
                 t, k = tracks.subset_with_index(p.inlier_observations)
                 return p.poses, p.points[k], t
