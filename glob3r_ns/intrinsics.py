@@ -15,8 +15,10 @@ What. ``select_intrinsics`` decides per capture, by comparing fits (model select
 inliers, not on a constant fitted to a set):
 
 1. the focal prior: when the pairs did not determine the focal, a few focal hypotheses (factors of
-   the prior) are each placed by global positioning and adjusted with the intrinsics held; the one
-   that keeps the most observations within the refinement's final threshold is the prior;
+   the prior) are each placed (the pairs' relative rotations recomputed from their F with that
+   focal, ``relative_poses_for_focal``, rotation averaging and global positioning) and adjusted
+   with the intrinsics held; the one that keeps the most observations within the refinement's
+   final threshold is the prior (``kitti_short_straight``: 614 px of 614-2458 px, truth 591);
 2. free against held: the refinement runs with the intrinsics free and with them held at the
    prior. The free fit is taken only when its camera is plausible (``camera_problems``: finite, a
    focal within a broad range, a distortion that keeps the projection monotonic over the image)
