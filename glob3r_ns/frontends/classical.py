@@ -53,6 +53,7 @@ import cv2
 import numpy as np
 import torch
 
+from glob3r_ns import two_view
 from glob3r_ns.calibration import estimate_shared_focal
 from glob3r_ns.geometry import project_to_so3
 from glob3r_ns.types import FramePrior, ImageSet, PairMatches, Window, WindowPrediction
@@ -123,6 +124,13 @@ class ClassicalFrontendConfig:
     min_inlier_ratio: float = 0.25
     """Fewest inliers as a fraction of the putative matches to keep a pair (rejects pairs whose
     epipolar geometry is fitted to a minority, e.g. symmetric structures)."""
+    planar_h_ratio: float = 0.8
+    """A pair whose inliers are this fraction or more explained by one homography is planar or
+    rotation-like (COLMAP's ``max_H_inlier_ratio``): its pose may come from the homography's
+    decomposition, and its F is left out of self-calibration."""
+    min_calibration_pairs: int = 3
+    """Self-calibration leaves planar pairs (``planar_h_ratio``) out when at least this many other
+    pairs of the camera remain; with fewer it uses every pair."""
     min_parallax_deg: float = 1.0
     """Pairs whose median rotation-compensated ray angle is below this are flagged low-parallax
     (rotation from the homography, zero translation)."""
@@ -163,7 +171,10 @@ class PairGeometry:
     """Verified two-view result for images (i, j), i < j, before the pose is decided.
 
     idx_i, idx_j: (M,) int64 inlier keypoint ids; confidence: (M,) float64;
-    F: (3, 3) with uv_j^T F uv_i = 0; num_putative: matches before verification.
+    F: (3, 3) with uv_j^T F uv_i = 0, or None when no F could be fitted and the pair holds by a
+    homography alone; num_putative: matches before verification; H: (3, 3) homography
+    uv_j ~ H uv_i fitted to the inliers (at ``ransac_threshold_px``) and ``num_h_inliers`` of them
+    it explains, or None.
     """
 
     i: int
@@ -171,8 +182,16 @@ class PairGeometry:
     idx_i: np.ndarray
     idx_j: np.ndarray
     confidence: np.ndarray
-    F: np.ndarray
+    F: np.ndarray | None
     num_putative: int
+    H: np.ndarray | None = None
+    num_h_inliers: int = 0
+
+    @property
+    def h_ratio(self) -> float:
+        """Fraction of the pair's inliers that one homography explains (COLMAP's H/F inlier
+        ratio): near 1 for a plane or a rotating camera, where F is not determined."""
+        return self.num_h_inliers / max(self.idx_i.shape[0], 1)
 
 
 def _rootsift(desc: np.ndarray) -> np.ndarray:
@@ -201,6 +220,15 @@ def _textured_box(grey: np.ndarray, margin: int = 16) -> tuple[int, int, int, in
 
 def _homogeneous(uv: np.ndarray) -> np.ndarray:
     return np.concatenate([uv, np.ones((uv.shape[0], 1))], 1)
+
+
+def _parallax_deg(R: np.ndarray, xi: np.ndarray, xj: np.ndarray) -> np.ndarray:
+    """(M,) rotation-compensated angle in degrees between the rays of normalised points xi, xj
+    (cam_j_from_cam_i rotation R)."""
+    ri, rj = _homogeneous(xi), _homogeneous(xj)
+    ri /= np.linalg.norm(ri, axis=1, keepdims=True)
+    rj /= np.linalg.norm(rj, axis=1, keepdims=True)
+    return np.degrees(np.arccos(np.clip(np.sum((ri @ R.T) * rj, 1), -1.0, 1.0)))
 
 
 class ClassicalFrontend:
@@ -303,13 +331,23 @@ class ClassicalFrontend:
         if m < cfg.min_inliers:
             return None
         uv_i, uv_j = fi.uv[ids_i], fj.uv[ids_j]
+        thr = cfg.ransac_threshold_px
         # Fundamental matrix first: cheap even when most putative matches are wrong.
-        F, mask = cv2.findFundamentalMat(
-            uv_i, uv_j, cv2.USAC_MAGSAC, cfg.ransac_threshold_px, cfg.ransac_confidence, cfg.ransac_max_iters
-        )
-        if F is None or F.shape != (3, 3):
-            return None
-        inl = mask.ravel().astype(bool)
+        fit = two_view.fundamental(uv_i, uv_j, thr, cfg.ransac_confidence, cfg.ransac_max_iters)
+        if fit is None:
+            # No F (OpenCV failed, or the matches are degenerate for it): a plane or a rotating
+            # camera still holds by a homography, which says everything the pair can tell.
+            hfit = two_view.homography(uv_i, uv_j, thr, cfg.ransac_confidence, cfg.ransac_max_iters)
+            if hfit is None:
+                logger.debug("pair (%d, %d): no fundamental matrix or homography, dropped", i, j)
+                return None
+            H, inl = hfit
+            n = int(inl.sum())
+            if n < cfg.min_inliers or n < cfg.min_inlier_ratio * m:
+                return None
+            logger.debug("pair (%d, %d): no fundamental matrix; kept by its homography", i, j)
+            return PairGeometry(i, j, ids_i[inl], ids_j[inl], conf[inl], None, m, H / np.linalg.norm(H), n)
+        F, inl = fit
         n = int(inl.sum())
         if n < cfg.min_inliers or n < cfg.min_inlier_ratio * m:
             return None
@@ -321,25 +359,26 @@ class ClassicalFrontend:
             sel = np.flatnonzero(inl)
             xi = cv2.undistortPoints(uv_i[sel].reshape(-1, 1, 2), Ki, known.params[ci, 4:8]).reshape(-1, 2)
             xj = cv2.undistortPoints(uv_j[sel].reshape(-1, 1, 2), Kj, known.params[cj, 4:8]).reshape(-1, 2)
-            thr = cfg.ransac_threshold_px / (0.5 * (Ki[0, 0] + Kj[0, 0]))
-            E, emask = cv2.findEssentialMat(
-                xi,
-                xj,
-                np.eye(3),
-                method=cv2.USAC_MAGSAC,
-                prob=cfg.ransac_confidence,
-                threshold=thr,
-                maxIters=cfg.ransac_max_iters,
+            efit = two_view.essential(
+                xi, xj, thr / (0.5 * (Ki[0, 0] + Kj[0, 0])), cfg.ransac_confidence, cfg.ransac_max_iters
             )
-            if E is None or E.shape != (3, 3):
+            if efit is None:
+                logger.debug("pair (%d, %d): no essential matrix, dropped", i, j)
                 return None
+            E, emask = efit
             inl = np.zeros(m, dtype=bool)
-            inl[sel[emask.ravel().astype(bool)]] = True
+            inl[sel[emask]] = True
             n = int(inl.sum())
             if n < cfg.min_inliers or n < cfg.min_inlier_ratio * m:
                 return None
             F = np.linalg.inv(Kj).T @ E @ np.linalg.inv(Ki)
-        return PairGeometry(i, j, ids_i[inl], ids_j[inl], conf[inl], F / np.linalg.norm(F), m)
+        # How much of the pair one homography explains (H/F inlier ratio): decides in ``_pose``
+        # whether the pose may come from the homography's decomposition (planar pairs).
+        H, num_h = None, 0
+        hfit = two_view.homography(uv_i[inl], uv_j[inl], thr, cfg.ransac_confidence, cfg.ransac_max_iters)
+        if hfit is not None:
+            H, num_h = hfit[0] / np.linalg.norm(hfit[0]), int(hfit[1].sum())
+        return PairGeometry(i, j, ids_i[inl], ids_j[inl], conf[inl], F / np.linalg.norm(F), m, H, num_h)
 
     def pair(self, images: ImageSet, i: int, j: int) -> PairGeometry | None:
         """Verified geometry of the unordered pair (i, j), stored with i < j; None if rejected."""
@@ -359,11 +398,15 @@ class ClassicalFrontend:
         for c in np.unique(cams):
             first = int(np.flatnonzero(cams == c)[0])
             w, h = images.size(first)
-            Fs, ws = [], []
+            Fs, ws, planar_Fs, planar_ws = [], [], [], []
             for (a, b), g in self._pairs.items():
-                if g is not None and cams[a] == c and cams[b] == c:
-                    Fs.append(g.F)
-                    ws.append(float(g.idx_i.shape[0]))
+                if g is not None and g.F is not None and cams[a] == c and cams[b] == c:
+                    # a planar / rotation-like pair's F is not determined by its matches
+                    planar = g.H is not None and g.h_ratio >= cfg.planar_h_ratio
+                    (planar_Fs if planar else Fs).append(g.F)
+                    (planar_ws if planar else ws).append(float(g.idx_i.shape[0]))
+            if len(Fs) < cfg.min_calibration_pairs:
+                Fs, ws = Fs + planar_Fs, ws + planar_ws
             if Fs:
                 f = estimate_shared_focal(
                     Fs,
@@ -392,27 +435,50 @@ class ClassicalFrontend:
             dist_i = dist_j = np.zeros(4)
         xi = cv2.undistortPoints(uv_i.reshape(-1, 1, 2), Ki, dist_i).reshape(-1, 2)
         xj = cv2.undistortPoints(uv_j.reshape(-1, 1, 2), Kj, dist_j).reshape(-1, 2)
-        E = Kj.T @ g.F @ Ki
-        U, _, Vt = np.linalg.svd(E)
-        E = U @ np.diag([1.0, 1.0, 0.0]) @ Vt  # nearest essential matrix
-        _, R, t, mask, _ = cv2.recoverPose(E, xi, xj, np.eye(3), distanceThresh=1e4)
-        R, t = np.asarray(R, np.float64), np.asarray(t, np.float64).ravel()
-        ri, rj = _homogeneous(xi), _homogeneous(xj)
-        ri /= np.linalg.norm(ri, axis=1, keepdims=True)
-        rj /= np.linalg.norm(rj, axis=1, keepdims=True)
-        parallax = np.degrees(np.arccos(np.clip(np.sum((ri @ R.T) * rj, 1), -1.0, 1.0)))
+        # support of a candidate pose: Sampson error within twice the RANSAC threshold, in front
+        support_thr = 2.0 * cfg.ransac_threshold_px / (0.5 * (Ki[0, 0] + Kj[0, 0]))
+        pose = None  # (R, t, keep) from the essential matrix
+        if g.F is not None:
+            E = Kj.T @ g.F @ Ki
+            U, _, Vt = np.linalg.svd(E)
+            E = U @ np.diag([1.0, 1.0, 0.0]) @ Vt  # nearest essential matrix
+            pose = two_view.recover_pose(E, xi, xj)
+        planar = g.H is not None and g.h_ratio >= cfg.planar_h_ratio
+        if pose is None and not planar:
+            logger.debug("pair (%d, %d): no relative pose, dropped", g.i, g.j)
+            return None
         H = None
-        if np.median(parallax) < cfg.min_parallax_deg:
-            # only low-parallax pairs need the homography (fitted to the verified inliers)
-            H, _ = cv2.findHomography(uv_i, uv_j, cv2.RANSAC, 2.0 * cfg.ransac_threshold_px)
+        hpose = None
+        if planar:
+            # A plane (or a rotating camera): F is not determined by the matches, so the pose of
+            # its essential matrix is arbitrary; the homography's decomposition is not (COLMAP's
+            # planar two-view geometry). It is taken unless the essential matrix's epipolar
+            # geometry is clearly supported by more points (off-plane ones).
+            hpose = two_view.pose_from_homography(np.linalg.inv(Kj) @ g.H @ Ki, xi, xj, support_thr)
+            if hpose is not None and pose is not None:
+                n_h = int(hpose[3].sum())
+                n_e = int(two_view.pose_support(pose[0], pose[1], xi, xj, support_thr).sum())
+                if n_e > n_h + max(2, int(0.05 * n_h)):
+                    hpose = None
+        if hpose is not None:
+            R, t, _, keep = hpose
+            if not t.any() or np.median(_parallax_deg(R, xi, xj)) < cfg.min_parallax_deg:
+                H = g.H  # the plane at infinity: a rotating camera (rotation from H, below)
+            else:
+                logger.debug("pair (%d, %d): pose from the homography (H/F %.2f)", g.i, g.j, g.h_ratio)
+        elif pose is not None:
+            R, t, keep = pose
+            if np.median(_parallax_deg(R, xi, xj)) < cfg.min_parallax_deg:
+                # only low-parallax pairs need this homography (fitted to the verified inliers)
+                hfit = two_view.homography(uv_i, uv_j, 2.0 * cfg.ransac_threshold_px)
+                H = None if hfit is None else hfit[0]
+        else:
+            H = g.H  # no physical decomposition of a homography-only pair: treat it as a rotation
         if H is not None:
             M = np.linalg.inv(Kj) @ H @ Ki
             R = project_to_so3(M if np.linalg.det(M) > 0 else -M)
             t = np.zeros(3)  # direction unknown: low parallax / pure rotation
             keep = np.ones(g.idx_i.shape[0], dtype=bool)
-        else:
-            keep = mask.ravel() > 0
-            t = t / max(np.linalg.norm(t), 1e-12)
         if int(keep.sum()) < cfg.min_inliers:
             return None
         return PairMatches(
