@@ -163,6 +163,7 @@ def closure_check(
     max_error_deg: float = 10.0,
     min_misses: int = 3,
     keep_connected: bool = True,
+    disconnect_min_misses: int | None = None,
 ) -> tuple[set[tuple[int, int]], dict[tuple[int, int], np.ndarray]]:
     """Edges on no triangle whose implied placement predicts matches that are missing.
 
@@ -182,7 +183,11 @@ def closure_check(
     the edge and a single support is strong evidence for it. So an edge with at least
     ``min_misses`` misses and no support is dropped; greedily, most misses first, re-testing the
     others without it (a flip also spoils the predictions of its neighbours' edges), and with
-    ``keep_connected`` never when that would disconnect its two images.
+    ``keep_connected`` never when that would disconnect its two images, unless the evidence
+    against it is overwhelming: at least ``disconnect_min_misses`` misses (None: never). Such an
+    edge is the only link of a group of views to the others (the two sides of a symmetric
+    object, two unrelated scenes, two groups of a capture joined by a wrong pair), and keeping it
+    would place the whole group wrongly: it is dropped, and the smaller side goes unregistered.
 
     rotations: (a, b) with a < b -> (3, 3) ``R_ba`` (cam_b_from_cam_a).
     Returns (dropped (a, b) keys, supporting pairs (k, l), k < l, not in ``rotations`` -> their
@@ -242,9 +247,15 @@ def closure_check(
             break
         worst = min(bad, key=lambda e: (-results[e][0], e))
         if keep_connected and _disconnects(adj, dropped, worst):
-            protected.add(worst)
-            continue
-        logger.debug("closure check: drop %s (%d misses)", worst, results[worst][0])
+            if disconnect_min_misses is None or results[worst][0] < disconnect_min_misses:
+                protected.add(worst)
+                continue
+            logger.info(
+                "closure check: pair %s is the only link between two groups of views and %d of the "
+                "pairs it predicts to overlap do not match: dropped (the groups are not merged)",
+                worst,
+                results[worst][0],
+            )
         dropped.add(worst)
     added: dict[tuple[int, int], np.ndarray] = {}
     for e in keys:

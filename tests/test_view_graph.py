@@ -289,3 +289,50 @@ def test_closure_check_returns_the_pairs_that_agree():
     assert {(0, 2), (1, 3), (2, 4)} <= set(added)
     for (a, b), R_ba in added.items():
         np.testing.assert_allclose(R_ba, R[b] @ R[a].T, atol=1e-9)
+
+
+def _groups_joined_wrong(anchor: int, placed_deg: float) -> tuple[np.ndarray, dict, object]:
+    """Twelve cameras 10 deg apart on an orbit (0..110) and eight more (170..240), each group
+    with its pairs up to 40 deg apart; every true pair between the groups is gone (they "did not
+    match") and one wrong pair (anchor, 12) joins them, placing camera 12 (truly at 170) at
+    ``placed_deg``. ``verify`` matches a pair within 40 deg of each other, inside one group only."""
+    az = [10 * k for k in range(12)] + [170 + 10 * k for k in range(8)]
+    R = _orbit(az)
+    edges = [(a, a + s) for s in (1, 2, 3, 4) for a in range(20 - s) if (a < 12) == (a + s < 12)]
+    rotations = {(a, b): R[b] @ R[a].T for a, b in edges}
+    rotations[(anchor, 12)] = _orbit([placed_deg])[0] @ R[anchor].T
+    inner = _orbit_verify(R, 40.0)
+
+    def verify(k: int, l: int):
+        return inner(k, l) if (k < 12) == (l < 12) else None
+
+    return R, rotations, verify
+
+
+@pytest.mark.parametrize(
+    "anchor, placed_deg",
+    [(11, 90.0), (5, 50.0)],  # joined 80 deg wrong, folding back; 12 a look-alike of view 5
+)
+def test_a_wrong_pair_joining_two_groups_is_dropped_and_the_groups_not_merged(anchor, placed_deg):
+    R, rotations, verify = _groups_joined_wrong(anchor, placed_deg)
+    bridge = (anchor, 12)
+    assert bridge not in rotation_cycle_filter(rotations, 10.0)  # on no triangle: unjudged
+    assert closure_check(rotations, verify, 10.0, 3)[0] == set()  # kept to stay connected
+    dropped, _ = closure_check(rotations, verify, 10.0, 3, disconnect_min_misses=6)
+    assert dropped == {bridge}
+    # what is left is two components; the view graph keeps the larger, the other is reported
+    n = 20
+    t = np.eye(3)[0] * np.arange(n)[:, None]
+    matches = [replace(_match(a, b, R, t), R_ji=R_ba) for (a, b), R_ba in rotations.items() if (a, b) not in dropped]
+    graph = build_view_graph(matches, _tracks_for_pairs({k: 30 for k in rotations}), n)
+    assert np.flatnonzero(graph.component).tolist() == list(range(12))
+    assert graph.dropped_components == [list(range(12, 20))]
+
+
+def test_a_look_alike_pair_on_triangles_is_rejected_by_the_cycle_filter():
+    """A look-alike pair injected inside a group (it closes triangles with correct pairs, camera
+    7 taken for a view 180 deg round the object) breaks them all and is the one edge dropped."""
+    R, rotations, _ = _groups_joined_wrong(11, 120.0)
+    rotations = {k: v for k, v in rotations.items() if k != (11, 12)}
+    rotations[(5, 7)] = _orbit([70 + 180])[0] @ R[5].T
+    assert rotation_cycle_filter(rotations, 10.0) == {(5, 7)}

@@ -113,6 +113,11 @@ class ClassicalFrontendConfig:
     mirrored) to the others, so that the triangle check keeps the correct, if rough, pair that
     it dropped before (measured AUC@30 0.511 -> 0.795). None disables the test (it needs
     ``max_cycle_error_deg``, its agreement threshold)."""
+    closure_disconnect_misses: int | None = 6
+    """The closure test drops even a pair that is the only link of a group of views to the others
+    when at least this many of the pairs it predicts fail to verify (and none agrees): a wrong
+    joining pair would place the whole group wrongly, so the group is left unregistered instead
+    of merged (None: such a pair is always kept)."""
     ransac_threshold_px: float = 1.5
     """Epipolar inlier threshold in pixels (of the working resolution)."""
     ransac_confidence: float = 0.999
@@ -617,7 +622,11 @@ class ClassicalFrontend:
             (m.i, m.j) if m.i < m.j else (m.j, m.i): m.R_ji if m.i < m.j else m.R_ji.T for m in matches
         }
         drop, added = closure_check(
-            rotations, verify, self.config.max_cycle_error_deg, self.config.closure_min_misses
+            rotations,
+            verify,
+            self.config.max_cycle_error_deg,
+            self.config.closure_min_misses,
+            disconnect_min_misses=self.config.closure_disconnect_misses,
         )
         if drop or added:
             logger.debug("closure check: dropped %s, added %s", sorted(drop), sorted(added))
