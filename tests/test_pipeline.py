@@ -99,6 +99,32 @@ def test_non_overlapping_images_keep_largest_component(orbit, tmp_path):
     assert set(result.dropped_images) == {"unrelated_0.png", "unrelated_1.png"}
 
 
+@pytest.mark.parametrize("mode", ["auto", "exhaustive"])
+def test_two_unrelated_scenes_register_the_larger_and_never_merge(tmp_path, mode):
+    """Bad input: a capture that is two unrelated scenes (other layout and textures). The larger
+    one registers, accurately; every image of the other is listed as not registered."""
+    mixed = tmp_path / "mixed"
+    mixed.mkdir()
+    scenes = {
+        "a": render_scene(SyntheticConfig(num_images=8, width=320, height=240, seed=3)),
+        "b": render_scene(SyntheticConfig(num_images=5, width=320, height=240, seed=11)),
+    }
+    for prefix, scene in scenes.items():
+        for name, img in zip(scene.names, scene.images):
+            Image.fromarray(img).save(mixed / f"{prefix}_{name}")
+    result = reconstruct(mixed, None, PipelineConfig(window_mode=mode))
+    rec = result.reconstruction
+    assert set(result.dropped_images) == {f"b_{n}" for n in scenes["b"].names}
+    assert rec.num_registered == 8
+    a = scenes["a"]
+    idx = [rec.names.index(f"a_{n}") for n in a.names]
+    for p, q in [(0, 3), (1, 7), (2, 5)]:  # relative rotations of scene a against its truth
+        R_est = rec.poses.R[idx[q]] @ rec.poses.R[idx[p]].T
+        R_gt = a.poses.R[q] @ a.poses.R[p].T
+        angle = np.degrees(np.arccos(np.clip((np.trace(R_est.T @ R_gt) - 1) / 2, -1, 1)))
+        assert angle < 1.0
+
+
 def test_textureless_images_fail_with_a_clear_message(tmp_path):
     for k in range(4):
         Image.fromarray(np.full((120, 160, 3), 128, np.uint8)).save(tmp_path / f"flat_{k}.png")
