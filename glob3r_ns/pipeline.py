@@ -114,6 +114,12 @@ class PipelineResult:
     peak_memory_mb: float
     dropped_images: list[str]
     export: object | None = None
+    diagnostics: dict[str, float] = field(default_factory=dict)
+    """Signs of a bad model: ``rotation_outlier_fraction`` (view-graph edges that rotation
+    averaging rejects), ``observation_outlier_fraction`` (track observations that global
+    positioning rejects)."""
+    warnings: tuple[str, ...] = ()
+    """What looks wrong with this reconstruction, for the user (also logged)."""
 
     @property
     def mean_reprojection_error(self) -> float:
@@ -296,7 +302,32 @@ def run_pipeline(
             recon = replace(recon, dense=align_dense_depth(recon, priors, config.depth))
     peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # KiB on Linux
     dropped = [images.names[i] for i in range(n) if not recon.poses.registered[i]]
-    return PipelineResult(recon, images, plan, stages.timings, peak_mb, dropped)
+    diagnostics, warnings = _model_checks(rot.outlier, pos.inlier_observations)
+    return PipelineResult(recon, images, plan, stages.timings, peak_mb, dropped, None, diagnostics, warnings)
+
+
+def _model_checks(
+    rotation_outliers: np.ndarray, observation_inliers: np.ndarray
+) -> tuple[dict[str, float], tuple[str, ...]]:
+    """Diagnostics and warnings of a finished model: a view graph whose relative rotations
+    disagree with the averaged ones (wrong pairs placed some views), or tracks that global
+    positioning cannot fit (wrong poses), mean the model is likely wrong somewhere."""
+    rot_out = float(np.mean(rotation_outliers)) if rotation_outliers.size else 0.0
+    obs_out = 1.0 - float(np.mean(observation_inliers)) if observation_inliers.size else 0.0
+    warnings = []
+    if rot_out > 0.25:
+        warnings.append(
+            f"{100 * rot_out:.0f} % of the verified image pairs disagree with the averaged camera "
+            "rotations: some views may be placed wrongly (repeated or symmetric structure?)"
+        )
+    if obs_out > 0.5:
+        warnings.append(
+            f"{100 * obs_out:.0f} % of the track observations do not fit the camera positions: "
+            "the poses may be wrong"
+        )
+    for w in warnings:
+        logger.warning(w)
+    return {"rotation_outlier_fraction": rot_out, "observation_outlier_fraction": obs_out}, tuple(warnings)
 
 
 def load_images(image_dir: Path, config: PipelineConfig) -> ImageSet:

@@ -98,6 +98,8 @@ def print_summary(result: PipelineResult, total_s: float) -> None:
     )
     if result.dropped_images:
         console.print(f"[yellow]Not registered:[/yellow] {', '.join(result.dropped_images)}")
+    for warning in result.warnings:
+        console.print(f"[yellow]Warning:[/yellow] {warning}")
     console.print(stage_time_table(result.timings, total_s))
     console.print(f"peak memory {result.peak_memory_mb:.0f} MB")
     if result.export is not None:
