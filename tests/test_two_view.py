@@ -170,3 +170,20 @@ def test_a_failing_estimator_drops_or_rescues_the_pair_never_raises(monkeypatch)
     assert m is not None and rotation_angle_deg(m.R_ji.T @ R) < 0.5 and angle_between_deg(m.t_ji, t) < 5.0
     monkeypatch.setattr(cv2, "findHomography", fail)
     assert ClassicalFrontend(ClassicalFrontendConfig(max_features=1000)).pair(images, 0, 1) is None
+
+
+FIXTURES = Path(__file__).resolve().parent / "fixtures"
+
+
+def test_pairs_that_crash_usac_are_kept_by_their_homography():
+    """Putative matches of frames (48, 49) and (98, 99) of the synthetic scene rendered as a dense
+    sequence (``SyntheticConfig(num_images=100, trajectory="orbit", arc_deg=100, supersample=1)``,
+    1 deg apart): OpenCV 4.10's USAC-MAGSAC raises ``!model.empty()`` on them. The wrapper returns
+    None and the pair is still explained by a homography (a near-rotation pair)."""
+    data = np.load(FIXTURES / "usac_crash_pairs.npz")
+    for key in ("48_49", "98_99"):
+        uv_i, uv_j = data[f"uv_i_{key}"].astype(np.float64), data[f"uv_j_{key}"].astype(np.float64)
+        fit = two_view.fundamental(uv_i, uv_j, 1.5, 0.999, 2000)
+        assert fit is None or fit[0].shape == (3, 3)
+        H, inliers = two_view.homography(uv_i, uv_j, 1.5)
+        assert inliers.mean() > 0.8
