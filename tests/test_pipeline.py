@@ -44,6 +44,10 @@ def test_synthetic_end_to_end_matches_truth(orbit, tmp_path):
     assert m.focal_error < 0.01, m
     assert m.ate_rmse_relative < 0.01, m
     assert result.mean_reprojection_error < 1.0
+    # a correct model: its pairs agree with the averaged rotations, its tracks with the positions
+    assert result.warnings == ()
+    assert result.diagnostics["rotation_outlier_fraction"] < 0.1, result.diagnostics
+    assert result.diagnostics["observation_outlier_fraction"] < 0.1, result.diagnostics
     assert (out / "transforms.json").is_file() and (out / "sparse_pc.ply").is_file()
     assert (out / "sparse" / "0" / "images.bin").is_file()
     assert set(result.timings) >= {
@@ -97,6 +101,17 @@ def test_non_overlapping_images_keep_largest_component(orbit, tmp_path):
     result = reconstruct(mixed, None, PipelineConfig())
     assert result.reconstruction.num_registered == 8
     assert set(result.dropped_images) == {"unrelated_0.png", "unrelated_1.png"}
+
+
+def test_model_checks_warn_on_a_model_that_looks_wrong():
+    from glob3r_ns.pipeline import _model_checks
+
+    good = _model_checks(np.array([False] * 9 + [True]), np.ones(100, bool))
+    assert good[1] == () and good[0]["rotation_outlier_fraction"] == pytest.approx(0.1)
+    bad_rotations = _model_checks(np.array([False] * 6 + [True] * 4), np.ones(100, bool))
+    assert len(bad_rotations[1]) == 1 and "40 % of the verified image pairs" in bad_rotations[1][0]
+    bad_tracks = _model_checks(np.zeros(4, bool), np.arange(100) < 30)
+    assert len(bad_tracks[1]) == 1 and "70 % of the track observations" in bad_tracks[1][0]
 
 
 @pytest.mark.parametrize("mode", ["auto", "exhaustive"])
