@@ -96,7 +96,13 @@ def essential(
         return None
     try:
         E, mask = cv2.findEssentialMat(
-            x_i, x_j, np.eye(3), method=cv2.USAC_MAGSAC, prob=confidence, threshold=threshold, maxIters=max_iters
+            x_i,
+            x_j,
+            np.eye(3),
+            method=cv2.USAC_MAGSAC,
+            prob=confidence,
+            threshold=threshold,
+            maxIters=max_iters,
         )
     except cv2.error as exc:
         logger.debug("findEssentialMat failed on %d matches: %s", x_i.shape[0], exc)
@@ -113,7 +119,9 @@ def homography(
     if not _pair_ok(uv_i, uv_j, 4):
         return None
     try:
-        H, mask = cv2.findHomography(uv_i, uv_j, cv2.RANSAC, threshold, maxIters=max_iters, confidence=confidence)
+        H, mask = cv2.findHomography(
+            uv_i, uv_j, cv2.RANSAC, threshold, maxIters=max_iters, confidence=confidence
+        )
     except cv2.error as exc:
         logger.debug("findHomography failed on %d matches: %s", uv_i.shape[0], exc)
         return None
@@ -136,7 +144,9 @@ def recover_pose(
         logger.debug("recoverPose failed on %d matches: %s", x_i.shape[0], exc)
         return None
     R, t = np.asarray(R, np.float64), np.asarray(t, np.float64).ravel()
-    if not (np.all(np.isfinite(R)) and np.all(np.isfinite(t)) and mask is not None and mask.size == x_i.shape[0]):
+    if not (
+        np.all(np.isfinite(R)) and np.all(np.isfinite(t)) and mask is not None and mask.size == x_i.shape[0]
+    ):
         return None
     return R, t / max(np.linalg.norm(t), 1e-12), mask.ravel() > 0
 
@@ -166,7 +176,9 @@ def _depths(R: np.ndarray, t: np.ndarray, x_i: np.ndarray, x_j: np.ndarray) -> t
     return s, u
 
 
-def pose_support(R: np.ndarray, t: np.ndarray, x_i: np.ndarray, x_j: np.ndarray, threshold: float) -> np.ndarray:
+def pose_support(
+    R: np.ndarray, t: np.ndarray, x_i: np.ndarray, x_j: np.ndarray, threshold: float
+) -> np.ndarray:
     """(M,) bool: points with Sampson error of ``E = [t]x R`` at most ``threshold`` (normalised
     units) that triangulate in front of both cameras."""
     E = skew(t) @ R
@@ -197,7 +209,11 @@ def pose_from_homography(
     mean_ray = ri.mean(0) / np.linalg.norm(ri.mean(0))
     found = []
     for R, t, n in zip(Rs, ts, ns):
-        R, t, n = np.asarray(R, np.float64), np.asarray(t, np.float64).ravel(), np.asarray(n, np.float64).ravel()
+        R, t, n = (
+            np.asarray(R, np.float64),
+            np.asarray(t, np.float64).ravel(),
+            np.asarray(n, np.float64).ravel(),
+        )
         if not (np.all(np.isfinite(R)) and np.all(np.isfinite(t)) and np.all(np.isfinite(n))):
             continue
         zi = ri @ n  # 1 / depth in camera i on the plane n^T X = 1

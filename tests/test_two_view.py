@@ -99,7 +99,7 @@ def test_pose_from_homography_recovers_rotation_translation_and_normal(tilt_deg)
     # a tilted plane alone is ambiguous (two physical solutions); 30 % off-plane points decide
     xi, xj = _plane_pair(rng, R, t, n, 4.0, off_plane=0.0 if tilt_deg == 0 else 0.3)
     uvi, uvj = xi * K[0, 0] + K[:2, 2], xj * K[0, 0] + K[:2, 2]
-    H, mask = two_view.homography(uvi, uvj, 1.5 if tilt_deg == 0 else 4.0)
+    H, _ = two_view.homography(uvi, uvj, 1.5 if tilt_deg == 0 else 4.0)
     M = np.linalg.inv(K) @ H @ K
     R_h, t_h, n_h, support = two_view.pose_from_homography(M, xi, xj, 2.0 / K[0, 0])
     assert rotation_angle_deg(R_h.T @ R) < 0.5
@@ -135,8 +135,14 @@ def test_plane_only_pair_registers_through_the_homography(known):
     img_i, img_j = _plane_images(R, t, 4.0)
     cams = Cameras(np.array([[300.0, 300.0, 160.0, 120.0, 0, 0, 0, 0]]), np.array([[320, 240]]))
     images = ImageSet(
-        Path("."), ["a.png", "b.png"], [img_i, img_j], np.array([[320, 240]] * 2), np.ones(2), False,
-        np.zeros(2, np.int64), cams if known else None,
+        Path("."),
+        ["a.png", "b.png"],
+        [img_i, img_j],
+        np.array([[320, 240]] * 2),
+        np.ones(2),
+        False,
+        np.zeros(2, np.int64),
+        cams if known else None,
     )
     fe = ClassicalFrontend(ClassicalFrontendConfig(max_features=1000))
     g = fe.pair(images, 0, 1)
@@ -155,8 +161,14 @@ def test_a_failing_estimator_drops_or_rescues_the_pair_never_raises(monkeypatch)
     R, t = so3_exp(np.radians([0.0, 3.0, 0.0])), np.array([-0.4, 0.0, 0.0])
     img_i, img_j = _plane_images(R, t, 4.0)
     images = ImageSet(
-        Path("."), ["a.png", "b.png"], [img_i, img_j], np.array([[320, 240]] * 2), np.ones(2), False,
-        np.zeros(2, np.int64), None,
+        Path("."),
+        ["a.png", "b.png"],
+        [img_i, img_j],
+        np.array([[320, 240]] * 2),
+        np.ones(2),
+        False,
+        np.zeros(2, np.int64),
+        None,
     )
 
     def fail(*args, **kwargs):

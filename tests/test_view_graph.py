@@ -323,7 +323,9 @@ def test_a_wrong_pair_joining_two_groups_is_dropped_and_the_groups_not_merged(an
     # what is left is two components; the view graph keeps the larger, the other is reported
     n = 20
     t = np.eye(3)[0] * np.arange(n)[:, None]
-    matches = [replace(_match(a, b, R, t), R_ji=R_ba) for (a, b), R_ba in rotations.items() if (a, b) not in dropped]
+    matches = [
+        replace(_match(a, b, R, t), R_ji=R_ba) for (a, b), R_ba in rotations.items() if (a, b) not in dropped
+    ]
     graph = build_view_graph(matches, _tracks_for_pairs({k: 30 for k in rotations}), n)
     assert np.flatnonzero(graph.component).tolist() == list(range(12))
     assert graph.dropped_components == [list(range(12, 20))]

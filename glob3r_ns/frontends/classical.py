@@ -16,11 +16,20 @@ is self-calibrated (``calibration.estimate_shared_focal``) from the F matrices o
 pair seen so far between images of that camera (principal point at the image centre); the
 estimate is refreshed at each window and returned in ``WindowPrediction.priors[frame].K``.
 
+Every estimator goes through ``two_view``, which returns None instead of raising (degenerate
+matches, OpenCV's USAC assertions on near-rotation pairs of dense sequences): such a pair is
+dropped, or kept by its homography when F cannot be fitted, never the run.
+
 Relative pose: E = K_j^T F K_i, decomposed with OpenCV ``recoverPose`` (cheirality) on the
-inliers; only cheirality-consistent inliers are returned. Low-parallax / pure-rotation pairs
-(median rotation-compensated ray angle below ``min_parallax_deg``) are flagged by returning a
-zero translation ``t_ji = (0, 0, 0)`` (direction unknown) and a rotation from the homography,
-R = K_j^-1 H K_i projected to SO(3), which is the exact model for a rotating camera.
+inliers; only cheirality-consistent inliers are returned. Planar pairs (a homography explains at
+least ``planar_h_ratio`` of the inliers, COLMAP's H/F test): F is not determined by a plane, so the
+pose comes from the homography's decomposition (``two_view.pose_from_homography``: cheirality,
+then support by the points) unless E's epipolar geometry is clearly better supported; their F is
+also left out of self-calibration. Low-parallax / pure-rotation pairs (median
+rotation-compensated ray angle below ``min_parallax_deg``, or a plane decomposition with no
+translation) are flagged by returning a zero translation ``t_ji = (0, 0, 0)`` (direction unknown)
+and a rotation from the homography, R = K_j^-1 H K_i projected to SO(3), which is the exact model
+for a rotating camera.
 
 Pairing: in a keyframe window every keyframe is matched to every other frame of the window;
 keyframes follow ``windows.select_keyframes`` with this frontend's coverage: the fraction of the
@@ -36,7 +45,9 @@ the pairs whose rotation breaks most of the triangles they close are dropped
 pair can verify with its epipolar geometry fitted to the mirrored structure (~180 deg flips).
 A flip on no triangle (often the only pairs joining two groups of views) is caught before and
 after that by what it predicts (``view_graph.closure_check``): chained through it, neighbours of
-its two images that should look in close directions are matched, and do not verify.
+its two images that should look in close directions are matched, and do not verify; when it is
+the only link of a group of views and overwhelmingly contradicted (``closure_disconnect_misses``)
+it is dropped even so, and the smaller group goes unregistered instead of being merged wrongly.
 
 Speed: SIFT runs on a grey copy of at most ``sift_max_side`` pixels per side, cropped to the box
 of non-uniform pixels (a rendered object on a plain background costs only its own area); the
