@@ -197,5 +197,5 @@ def test_pairs_that_crash_usac_are_kept_by_their_homography():
         uv_i, uv_j = data[f"uv_i_{key}"].astype(np.float64), data[f"uv_j_{key}"].astype(np.float64)
         fit = two_view.fundamental(uv_i, uv_j, 1.5, 0.999, 2000)
         assert fit is None or fit[0].shape == (3, 3)
-        H, inliers = two_view.homography(uv_i, uv_j, 1.5)
+        _, inliers = two_view.homography(uv_i, uv_j, 1.5)
         assert inliers.mean() > 0.8
