@@ -193,7 +193,8 @@ def main() -> None:
                 continue
             auc = by[method]["auc30"]
             flag = ""
-            if auc < 0.9 * best and not by[method].get("warnings") and "error" not in by[method]:
+            said = [w for w in by[method].get("warnings", []) if not w.startswith("intrinsics:")]
+            if auc < 0.9 * best and not said and "error" not in by[method]:
                 flag = " COLLAPSED SILENTLY"
             parts.append(f"{method} AUC@30/best-COLMAP {auc / best:.3f}{flag}")
         explicit = [by[m]["auc30"] for m in ("ours-sequential", "ours-exhaustive") if m in by]

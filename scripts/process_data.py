@@ -428,6 +428,8 @@ class ProcessGlob3r:
             original = {new: old for old, new in renamed.items()}
             names = ", ".join(original.get(n, n) for n in export.unregistered)
             CONSOLE.print(f"[yellow]Not registered (left out of transforms.json):[/yellow] {escape(names)}")
+        for warning in result.warnings:
+            CONSOLE.print(f"[yellow]Warning:[/yellow] {escape(warning)}")
         if export.skipped_depth:
             original = {new: old for old, new in renamed.items()}
             names = ", ".join(original.get(n, n) for n in export.skipped_depth)

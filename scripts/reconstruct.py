@@ -218,6 +218,8 @@ def print_summary(result: PipelineResult, total_s: float, min_registered_fractio
         skipped = [rec.names[i] for i in dense.skipped if rec.poses.registered[i]]
         if skipped:
             console.print(f"[yellow]No dense depth:[/yellow] {', '.join(skipped)}")
+    for warning in result.warnings:
+        console.print(f"[yellow]Warning:[/yellow] {warning}")
     console.print(stage_time_table(result.timings, total_s))
     console.print(f"peak memory {result.peak_memory_mb:.0f} MB")
     if result.export is not None:

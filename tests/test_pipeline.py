@@ -44,6 +44,10 @@ def test_synthetic_end_to_end_matches_truth(orbit, tmp_path):
     assert m.focal_error < 0.01, m
     assert m.ate_rmse_relative < 0.01, m
     assert result.mean_reprojection_error < 1.0
+    # a correct model: its pairs agree with the averaged rotations, its tracks with the positions
+    assert result.warnings == ()
+    assert result.diagnostics["rotation_outlier_fraction"] < 0.1, result.diagnostics
+    assert result.diagnostics["observation_outlier_fraction"] < 0.1, result.diagnostics
     assert (out / "transforms.json").is_file() and (out / "sparse_pc.ply").is_file()
     assert (out / "sparse" / "0" / "images.bin").is_file()
     assert set(result.timings) >= {
@@ -97,6 +101,43 @@ def test_non_overlapping_images_keep_largest_component(orbit, tmp_path):
     result = reconstruct(mixed, None, PipelineConfig())
     assert result.reconstruction.num_registered == 8
     assert set(result.dropped_images) == {"unrelated_0.png", "unrelated_1.png"}
+
+
+def test_model_checks_warn_on_a_model_that_looks_wrong():
+    from glob3r_ns.pipeline import _model_checks
+
+    good = _model_checks(np.array([False] * 9 + [True]), np.ones(100, bool))
+    assert good[1] == () and good[0]["rotation_outlier_fraction"] == pytest.approx(0.1)
+    bad_rotations = _model_checks(np.array([False] * 6 + [True] * 4), np.ones(100, bool))
+    assert len(bad_rotations[1]) == 1 and "40 % of the verified image pairs" in bad_rotations[1][0]
+    bad_tracks = _model_checks(np.zeros(4, bool), np.arange(100) < 30)
+    assert len(bad_tracks[1]) == 1 and "70 % of the track observations" in bad_tracks[1][0]
+
+
+@pytest.mark.parametrize("mode", ["auto", "exhaustive"])
+def test_two_unrelated_scenes_register_the_larger_and_never_merge(tmp_path, mode):
+    """Bad input: a capture that is two unrelated scenes (other layout and textures). The larger
+    one registers, accurately; every image of the other is listed as not registered."""
+    mixed = tmp_path / "mixed"
+    mixed.mkdir()
+    scenes = {
+        "a": render_scene(SyntheticConfig(num_images=8, width=320, height=240, seed=3)),
+        "b": render_scene(SyntheticConfig(num_images=5, width=320, height=240, seed=11)),
+    }
+    for prefix, scene in scenes.items():
+        for name, img in zip(scene.names, scene.images):
+            Image.fromarray(img).save(mixed / f"{prefix}_{name}")
+    result = reconstruct(mixed, None, PipelineConfig(window_mode=mode))
+    rec = result.reconstruction
+    assert set(result.dropped_images) == {f"b_{n}" for n in scenes["b"].names}
+    assert rec.num_registered == 8
+    a = scenes["a"]
+    idx = [rec.names.index(f"a_{n}") for n in a.names]
+    for p, q in [(0, 3), (1, 7), (2, 5)]:  # relative rotations of scene a against its truth
+        R_est = rec.poses.R[idx[q]] @ rec.poses.R[idx[p]].T
+        R_gt = a.poses.R[q] @ a.poses.R[p].T
+        angle = np.degrees(np.arccos(np.clip((np.trace(R_est.T @ R_gt) - 1) / 2, -1, 1)))
+        assert angle < 1.0
 
 
 def test_textureless_images_fail_with_a_clear_message(tmp_path):
