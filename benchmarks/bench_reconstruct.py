@@ -66,7 +66,7 @@ def _worker(method: str, image_dir: Path) -> dict:
         from glob3r_ns.pipeline import PipelineConfig, reconstruct
 
         torch.set_num_threads(2)
-        config = PipelineConfig(window_mode=OURS[method])
+        config = PipelineConfig(window_mode=OURS[method], depth=False)  # poses only, as COLMAP
         t0 = time.perf_counter()
         res = reconstruct(image_dir, None, config)
         seconds = time.perf_counter() - t0

@@ -45,7 +45,7 @@ def test_synthetic_end_to_end_matches_truth(orbit, tmp_path):
     assert m.ate_rmse_relative < 0.01, m
     assert result.mean_reprojection_error < 1.0
     # a correct model: its pairs agree with the averaged rotations, its tracks with the positions
-    assert result.warnings == ()
+    assert result.warnings == []
     assert result.diagnostics["rotation_outlier_fraction"] < 0.1, result.diagnostics
     assert result.diagnostics["observation_outlier_fraction"] < 0.1, result.diagnostics
     assert (out / "transforms.json").is_file() and (out / "sparse_pc.ply").is_file()
