@@ -12,7 +12,6 @@ Exit codes are README's "Exit codes".
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import os
 import random
@@ -36,6 +35,7 @@ from glob3r_ns import output_dir as od
 from glob3r_ns.pipeline import PipelineConfig
 from glob3r_ns.synthetic import SyntheticConfig, render_scene, write_scene
 from tests.test_process_data import _fake_reconstruct
+from tests.test_process_data import _snapshot as _hashes
 
 SMALL = {"width": 240, "height": 180, "supersample": 1}
 
@@ -43,15 +43,6 @@ SMALL = {"width": 240, "height": 180, "supersample": 1}
 # ----------------------------------------------------------------------------- helpers
 
 
-def _hashes(root: Path) -> dict[str, str]:
-    """Relative path -> sha1 of every file under ``root`` (folders as 'dir'); {} if absent."""
-    if not root.exists():
-        return {}
-    out = {}
-    for p in sorted(root.rglob("*")):
-        rel = p.relative_to(root).as_posix()
-        out[rel] = "dir" if p.is_dir() else hashlib.sha1(p.read_bytes()).hexdigest()
-    return out
 
 
 def _render(folder: Path, names: list[str] | None = None, **cfg) -> Path:
