@@ -500,10 +500,21 @@ def test_pure_rotation_warns_and_never_makes_up_a_baseline(tmp_path, capsys, mem
     _assert_consistent(out)
 
 
-# Left out: dense sequences with near-zero baselines (16 orbit frames 1 degree apart) and random
-# degenerate pairs fed to the estimators. On this branch the first dies with OpenCV's
-# "!model.empty()" assertion in cv2.findFundamentalMat (frontends/classical.py, issue 13 item 10,
-# fixed in the classical frontend by another branch); add them back with that fix.
+def test_dense_sequence_with_near_zero_baselines(tmp_path, capsys):
+    """16 orbit frames 1 degree apart: before the estimators were made to fail softly
+    (``two_view``), one of these pairs killed the run with OpenCV's "!model.empty()" assertion
+    in cv2.findFundamentalMat. Now a degenerate pair is dropped and the run succeeds. (Random
+    degenerate pairs fed to every estimator one by one: tests/test_two_view.py.)"""
+    data = _render(tmp_path / "dense", num_images=16, arc_deg=15.0)
+    inputs = _hashes(data)
+    out = tmp_path / "out"
+    code = _run(_g(out, data, depth=False))
+    text = capsys.readouterr()
+    assert code == 0, text.err
+    assert "Traceback" not in text.err and "error" not in text.err.lower(), text.err
+    meta = json.loads((out / "transforms.json").read_text())
+    assert len(meta["frames"]) == 16
+    assert _hashes(data) == inputs
 
 
 # ----------------------------------------------------------------------------- order, registration
