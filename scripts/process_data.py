@@ -244,9 +244,15 @@ def user_message(text: str, copies: Path, data: Path, renamed: dict[str, str]) -
             text,
         )
         text = text.replace(folder, str(data))
-    if original:
-        text = re.sub(r"\bframe_\d{5}\.\w+", lambda m: original.get(m.group(0), m.group(0)), text)
-    return text
+    return user_names(text, original)
+
+
+def user_names(text: str, original: dict[str, str]) -> str:
+    """``text`` with the copies' names (``frame_00005.jpg``) replaced by the user's (``original``:
+    copy name -> user's name)."""
+    if not original:
+        return text
+    return re.sub(r"\bframe_\d{5}\.\w+", lambda m: original.get(m.group(0), m.group(0)), text)
 
 
 # ----------------------------------------------------------------------------- the command
@@ -424,14 +430,14 @@ class ProcessGlob3r:
             f"{export.num_points} points; mean reprojection error {export.mean_reprojection_error:.3f} px "
             f"(full resolution); windows: {result.plan.mode} ({len(result.plan.windows)})"
         )
+        original = {new: old for old, new in renamed.items()}  # the user's names of the copies
         if export.unregistered:
-            original = {new: old for old, new in renamed.items()}
             names = ", ".join(original.get(n, n) for n in export.unregistered)
             CONSOLE.print(f"[yellow]Not registered (left out of transforms.json):[/yellow] {escape(names)}")
         for warning in result.warnings:
-            CONSOLE.print(f"[yellow]Warning:[/yellow] {escape(warning)}")
+            # warnings name images by their copies' names (frame_00005.jpg): name the user's
+            CONSOLE.print(f"[yellow]Warning:[/yellow] {escape(user_names(warning, original))}")
         if export.skipped_depth:
-            original = {new: old for old, new in renamed.items()}
             names = ", ".join(original.get(n, n) for n in export.skipped_depth)
             CONSOLE.print(f"[yellow]No dense depth (written as invalid):[/yellow] {escape(names)}")
         CONSOLE.print(stage_time_table(timings, total_s))

@@ -444,3 +444,16 @@ def test_demo_without_data_prints_pose_error(tmp_path, capsys):
     assert metrics.num_registered == metrics.num_images == 8
     assert metrics.rra1 >= 0.85 and metrics.rra5 == 1.0 and metrics.auc30 > 0.95, metrics
     assert (tmp_path / "demo" / "transforms.json").exists()
+
+
+def test_warnings_name_the_users_files():
+    """Warnings of the pipeline name images by their staging copies' names; the summary maps them
+    back to the user's names (and leaves other text alone)."""
+    from glob3r_ns.scripts.process_data import user_names
+
+    original = {"frame_00002.jpg": "IMG_7.jpg", "frame_00010.jpg": "0009.jpg"}
+    text = "frame_00002.jpg unregistered after refinement; frame_00010.jpg too; frame_00003.jpg kept"
+    assert user_names(text, original) == (
+        "IMG_7.jpg unregistered after refinement; 0009.jpg too; frame_00003.jpg kept"
+    )
+    assert user_names(text, {}) == text
