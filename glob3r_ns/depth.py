@@ -125,7 +125,9 @@ def check_depth_scale(
         uv, z = sparse_depths(recon, i)
         fit = fit_depth_scale(_sample_nearest(d, uv), z, config) if z.size else None
         if fit is None:
-            skipped[i] = f"fewer than {config.min_inliers} sparse points agree with the dense depth (scale unchecked)"
+            skipped[i] = (
+                f"fewer than {config.min_inliers} sparse points agree with the dense depth (scale unchecked)"
+            )
             continue
         scales[i] = fit.scale
         if abs(fit.scale - 1.0) > config.max_scale_deviation:
@@ -141,12 +143,17 @@ def dense_depth(
     priors: dict[int, FramePrior],
     align: DepthAlignConfig = DepthAlignConfig(),
     mvs=None,
+    executor=None,
+    on_done=None,
+    names: list[str] | None = None,
 ) -> DenseDepth | None:
     """Dense depth and confidence of every registered image, in scene units.
 
     images: (H, W, 3) uint8 at working resolution. priors: a learned frontend's depth per image
     (may be empty). With priors: RANSAC-aligned prior depth, confidence from the multi-view
-    consistency check; without: multi-view stereo (``mvs``: an ``MVSConfig``), its scale checked.
+    consistency check; without: multi-view stereo (``mvs``: an ``MVSConfig``), its scale checked,
+    one frame per job of ``executor`` (None: here; ``mvs.compute_mvs``); on_done(k): k more
+    frames done; names: image names (errors).
     """
     from glob3r_ns.mvs import MVSConfig, compute_mvs, prior_confidence
 
@@ -158,7 +165,8 @@ def dense_depth(
             return None
         dense = prior_confidence(aligned, *args, mvs)
     else:
-        dense, _ = check_depth_scale(recon, compute_mvs(*args, mvs), align)
+        maps = compute_mvs(*args, mvs, executor=executor, on_done=on_done, names=names)
+        dense, _ = check_depth_scale(recon, maps, align)
     return dense
 
 

@@ -39,6 +39,7 @@ resolution.
 
 from __future__ import annotations
 
+import functools
 import logging
 from collections import OrderedDict
 from dataclasses import dataclass
@@ -143,7 +144,9 @@ def _dist(params: np.ndarray) -> tuple[float, float, float, float]:
     return tuple(float(v) for v in params[4:8])  # type: ignore[return-value]
 
 
-def _pixel_rays(params: np.ndarray, size: tuple[int, int], scale: tuple[float, float], device) -> torch.Tensor:
+def _pixel_rays(
+    params: np.ndarray, size: tuple[int, int], scale: tuple[float, float], device
+) -> torch.Tensor:
     """(H, W, 3) rays (z = 1, camera frame) through the pixel centres of a grid of ``size`` (w, h)
     that samples the working image at ``scale`` (sx, sy) = grid size / working size."""
     w, h = size
@@ -272,7 +275,9 @@ def _make_view(image: np.ndarray, params: np.ndarray, scale: float, device) -> _
     else:
         size = (w, h)
     sc = (size[0] / w, size[1] / h)
-    return _View(torch.from_numpy(g).to(device)[None, None], _pixel_rays(params, size, sc, device), size, sc, params)
+    return _View(
+        torch.from_numpy(g).to(device)[None, None], _pixel_rays(params, size, sc, device), size, sc, params
+    )
 
 
 def _window_sum(x: torch.Tensor, r: int) -> torch.Tensor:
@@ -321,7 +326,11 @@ def _warp_grid(ref: _View, src: _View, R: np.ndarray, t: np.ndarray, inv: torch.
 
 
 def cost_volume(
-    ref: _View, sources: list[tuple[_View, np.ndarray, np.ndarray]], depth: torch.Tensor, radius: int, chunk: int
+    ref: _View,
+    sources: list[tuple[_View, np.ndarray, np.ndarray]],
+    depth: torch.Tensor,
+    radius: int,
+    chunk: int,
 ) -> torch.Tensor:
     """(S, K, h, w) NCC of each source against the reference for depth hypotheses (K, h, w)
     (or (K, 1, 1) planes, broadcast); -1 where a window leaves the source. Batched path."""
@@ -339,10 +348,16 @@ def cost_volume(
             grid, valid = _warp_grid(ref, src, R, t, inv[k0 : k0 + step])
             n = grid.shape[0]
             warped = F.grid_sample(
-                src.grey.expand(n, -1, -1, -1), grid, mode="bilinear", padding_mode="border", align_corners=False
+                src.grey.expand(n, -1, -1, -1),
+                grid,
+                mode="bilinear",
+                padding_mode="border",
+                align_corners=False,
             )
             # one window sum over the four maps: I_s, I_s^2, I_s I_r, invalid samples
-            sums = _window_sum(torch.cat([warped, warped * warped, warped * g, (~valid)[:, None].float()], 1), radius)
+            sums = _window_sum(
+                torch.cat([warped, warped * warped, warped * g, (~valid)[:, None].float()], 1), radius
+            )
             mu_s = sums[:, 0:1] / count
             var_s = (sums[:, 1:2] / count).sub_(mu_s * mu_s).clamp_min_(0.0)
             cov = (sums[:, 2:3] / count).sub_(mu_r * mu_s)
@@ -386,7 +401,10 @@ def cost_volume_reference(
         for k in range(K):
             for y in range(h):
                 for x in range(w):
-                    ys, xs = slice(max(0, y - radius), y + radius + 1), slice(max(0, x - radius), x + radius + 1)
+                    ys, xs = (
+                        slice(max(0, y - radius), y + radius + 1),
+                        slice(max(0, x - radius), x + radius + 1),
+                    )
                     pr, ps, ok = [], [], True
                     for yy in range(ys.start, min(h, ys.stop)):
                         for xx in range(xs.start, min(w, xs.stop)):
@@ -451,7 +469,9 @@ def _best_inverse_depth(score: torch.Tensor, inv: torch.Tensor, step: torch.Tens
     cp = score.gather(0, (best + 1).clamp_max(K - 1))[0]
     interior = (best[0] > 0) & (best[0] < K - 1)
     denom = cm - 2.0 * c0 + cp
-    off = torch.where(interior & (denom < -1e-9), 0.5 * (cm - cp) / denom.clamp_max(-1e-9), torch.zeros_like(c0))
+    off = torch.where(
+        interior & (denom < -1e-9), 0.5 * (cm - cp) / denom.clamp_max(-1e-9), torch.zeros_like(c0)
+    )
     off = off.clamp(-0.5, 0.5)
     return inv.gather(0, best)[0] + off * step, c0
 
@@ -497,13 +517,17 @@ def consistency_counts(
         hj, wj = Dj.shape
         inside = (zj > 1e-6) & (uj >= 0.5) & (uj <= wj - 0.5) & (vj >= 0.5) & (vj <= hj - 0.5)
         grid = torch.stack([2.0 * uj / wj - 1.0, 2.0 * vj / hj - 1.0], -1)[None]
-        dj = F.grid_sample(Dj[None, None], grid, mode="bilinear", padding_mode="border", align_corners=False)[0, 0]
+        dj = F.grid_sample(Dj[None, None], grid, mode="bilinear", padding_mode="border", align_corners=False)[
+            0, 0
+        ]
         # a bilinear depth that mixes a valid and an invalid (0) neighbour is rejected
         vj_ok = F.grid_sample(
             (Dj > 0).float()[None, None], grid, mode="bilinear", padding_mode="border", align_corners=False
         )[0, 0]
         # the source ray at (uj, vj), interpolated in its ray grid (smooth; no undistortion loop)
-        ray_j = F.grid_sample(rays[j].permute(2, 0, 1)[None], grid, mode="bilinear", padding_mode="border", align_corners=False)
+        ray_j = F.grid_sample(
+            rays[j].permute(2, 0, 1)[None], grid, mode="bilinear", padding_mode="border", align_corners=False
+        )
         Xb = ray_j[0].permute(1, 2, 0) * dj[..., None]
         Rb, tb = _relative(poses, j, i)
         Xi = Xb @ torch.as_tensor(Rb, dtype=torch.float32, device=dev).T + torch.as_tensor(
@@ -562,7 +586,9 @@ def _sweep_frame(
         ref = views(i, scale)
         srcv = [(views(j, scale), *_relative(poses, i, j)) for j in srcs]
         if level == 0:
-            hyp = torch.linspace(inv_lo, inv_hi, K, device=dev)[:, None, None].expand(-1, ref.size[1], ref.size[0])
+            hyp = torch.linspace(inv_lo, inv_hi, K, device=dev)[:, None, None].expand(
+                -1, ref.size[1], ref.size[0]
+            )
         else:
             inv_d = F.interpolate(inv_d[None, None], size=(ref.size[1], ref.size[0]), mode="nearest")[0, 0]
             n = config.refine_hypotheses
@@ -592,12 +618,18 @@ def compute_mvs(
     *,
     reference: bool = False,
     frames: list[int] | None = None,
+    executor=None,
+    on_done=None,
+    names: list[str] | None = None,
 ) -> DenseDepth:
     """Dense depth and confidence of every registered frame (or of ``frames``).
 
     images: (H, W, 3) uint8 at working resolution, index-aligned with the poses; cameras at the
     same resolution; points (P, 3) and tracks the bundle-adjusted sparse model (view selection,
     depth range). reference: use ``cost_volume_reference`` (tiny images only).
+    executor: runs the per-frame sweeps (``glob3r_ns.executor``; each image shared once; None:
+    one after another here); on_done(k): k more frames swept; names: image names for errors.
+    The consistency check and the confidence (they read every frame's depth) run here.
     Returns maps at working resolution; frames without depth are in ``DenseDepth.skipped``.
     """
     dev = torch.device(config.device)
@@ -605,23 +637,12 @@ def compute_mvs(
     todo = [int(i) for i in (frames if frames is not None else np.flatnonzero(reg))]
     params = {int(i): cameras.params[int(camera_of_image[i])] for i in range(len(images))}
     sources = select_sources(poses, points, tracks, config.num_sources, config.min_angle_deg)
-    cache: OrderedDict[tuple[int, float], _View] = OrderedDict()
-    capacity = 6 * (config.num_sources + 1)  # recent images and levels (bounded memory)
-
-    def views(j: int, scale: float) -> _View:  # an image at a level, prepared once while recent
-        key = (j, scale)
-        if key in cache:
-            cache.move_to_end(key)
-        else:
-            cache[key] = _make_view(images[j], params[j], scale, dev)
-            if len(cache) > capacity:
-                cache.popitem(last=False)
-        return cache[key]
-
+    views = _view_cache(images, params, config)
     skipped: dict[int, str] = {}
     depths: dict[int, torch.Tensor] = {}
     scores: dict[int, torch.Tensor] = {}
     stds: dict[int, torch.Tensor] = {}
+    jobs: list[tuple[int, list[int], float, float]] = []
     for i in todo:
         if not reg[i]:
             skipped[i] = "not registered"
@@ -634,10 +655,55 @@ def compute_mvs(
         if not srcs:
             skipped[i] = "no source view with enough baseline"
             continue
-        d, s, std = _sweep_frame(i, images, params, poses, srcs, rng[0], rng[1], config, reference, views)
-        depths[i], scores[i], stds[i] = d, s, std
+        jobs.append((i, srcs, float(rng[0]), float(rng[1])))
+    if executor is None:
+        for i, srcs, near, far in jobs:
+            d, s, std = _sweep_frame(i, images, params, poses, srcs, near, far, config, reference, views)
+            depths[i], scores[i], stds[i] = d, s, std
+            if on_done is not None:
+                on_done(1)
+    else:
+        shared = {j: executor.share(images[j]) for j in sorted({f for i, s, _, _ in jobs for f in (i, *s)})}
+        out = executor.map(
+            functools.partial(_sweep_job, params, poses, config, reference),
+            [(i, srcs, near, far, {j: shared[j] for j in (i, *srcs)}) for i, srcs, near, far in jobs],
+            describe=lambda job: f"dense depth of image {names[job[0]] if names else job[0]}",
+            on_done=on_done,
+            gpu=dev.type == "cuda",
+        )
+        for (i, *_), maps in zip(jobs, out, strict=True):
+            depths[i], scores[i], stds[i] = (torch.from_numpy(np.array(m)).to(dev) for m in maps)
     rays = _Rays(views)
     return _finish(depths, rays, poses, params, sources, config, skipped, scores, stds)
+
+
+def _view_cache(images, params: dict[int, np.ndarray], config: MVSConfig):
+    """views(j, scale) -> ``_View`` of image j at a pyramid level, prepared once while recent."""
+    cache: OrderedDict[tuple[int, float], _View] = OrderedDict()
+    capacity = 6 * (config.num_sources + 1)  # recent images and levels (bounded memory)
+    dev = torch.device(config.device)
+
+    def views(j: int, scale: float) -> _View:
+        key = (j, scale)
+        if key in cache:
+            cache.move_to_end(key)
+        else:
+            cache[key] = _make_view(images[j], params[j], scale, dev)
+            if len(cache) > capacity:
+                cache.popitem(last=False)
+        return cache[key]
+
+    return views
+
+
+def _sweep_job(params, poses: Poses, config: MVSConfig, reference: bool, job) -> tuple[np.ndarray, ...]:
+    """One frame's sweep (``_sweep_frame``) as an executor job: (depth, score, std) arrays.
+    job: (frame, sources, near, far, {image index: shared image} of the frame and its sources)."""
+    i, srcs, near, far, shared = job
+    images = {j: h.get() for j, h in shared.items()}
+    views = _view_cache(images, params, config)
+    maps = _sweep_frame(i, images, params, poses, srcs, near, far, config, reference, views)
+    return tuple(m.cpu().numpy() for m in maps)
 
 
 class _Rays:
@@ -685,7 +751,9 @@ def prior_confidence(
     dev = torch.device(config.device)
     params = {int(i): cameras.params[int(camera_of_image[i])] for i in range(len(images))}
     sources = select_sources(poses, points, tracks, config.num_sources, config.min_angle_deg)
-    depths = {i: torch.from_numpy(np.ascontiguousarray(d, np.float32)).to(dev) for i, d in dense.depth.items()}
+    depths = {
+        i: torch.from_numpy(np.ascontiguousarray(d, np.float32)).to(dev) for i, d in dense.depth.items()
+    }
     rays = {i: _make_view(images[i], params[i], 1.0, dev).rays for i in depths}
     out_d, out_c = {}, {}
     skipped = dict(dense.skipped)
@@ -697,7 +765,11 @@ def prior_confidence(
             skipped[i] = "no source view has a depth map to check consistency against"
             continue
         prior_c = dense.confidence.get(i)
-        c = torch.ones_like(depths[i]) if prior_c is None else torch.from_numpy(prior_c.astype(np.float32)).to(dev)
+        c = (
+            torch.ones_like(depths[i])
+            if prior_c is None
+            else torch.from_numpy(prior_c.astype(np.float32)).to(dev)
+        )
         c = torch.where(count >= min(config.min_consistent, checked), c, torch.zeros_like(c))
         out_c[i] = c.cpu().numpy()
         out_d[i] = np.where(out_c[i] > 0, dense.depth[i], 0.0).astype(np.float32)

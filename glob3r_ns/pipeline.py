@@ -27,6 +27,7 @@ import numpy as np
 from glob3r_ns.bundle_adjustment import BAConfig, bundle_adjust
 from glob3r_ns.calibration import focal_is_determined
 from glob3r_ns.depth import DepthAlignConfig, dense_depth
+from glob3r_ns.executor import Executor, make_executor
 from glob3r_ns.frontends import FrontendConfig, make_frontend
 from glob3r_ns.frontends.classical import ClassicalFrontendConfig
 from glob3r_ns.image_io import load_image_set
@@ -136,6 +137,15 @@ class PipelineConfig:
     intrinsics_selection: IntrinsicsConfig = field(default_factory=IntrinsicsConfig)
     """Which estimated intrinsics the refinement frees (``intrinsics.select_intrinsics``) and the
     checks every camera and image must pass before a result is returned."""
+    executor: Literal["local", "ray"] = "local"
+    """Where the frontend's per-image / per-pair jobs and the per-frame dense depth run: 'local'
+    in this process, 'ray' as Ray tasks (``pip install glob3r-ns[ray]``; ``glob3r_ns.executor``).
+    The result is the same with either; the global stages always run in this process."""
+    ray_address: str | None = None
+    """With executor 'ray': the cluster to run on ('auto': the one ``ray start --head`` started
+    on this network; 'ray://HOST:10001'); None starts a local Ray runtime for the run."""
+    ray_num_cpus: int | None = None
+    """With executor 'ray' and no ray_address: CPUs of the local runtime (None: all of them)."""
 
 
 @dataclass(frozen=True)
@@ -277,6 +287,9 @@ def _local_descriptors(frontend, images: ImageSet) -> list[np.ndarray]:
     (computed once, reused by its windows), else a small extraction of our own."""
     feats = getattr(frontend, "features", None)
     if callable(feats):
+        prefetch = getattr(frontend, "prefetch_features", None)
+        if callable(prefetch):
+            prefetch(images, range(len(images)))
         return [feats(images, i).desc.cpu().numpy() for i in range(len(images))]
     return [rootsift_features(img) for img in images.images]
 
@@ -379,18 +392,33 @@ def _with_shared_intrinsics(images: ImageSet, shared: bool) -> ImageSet:
 
 
 def run_pipeline(
-    images: ImageSet, config: PipelineConfig = PipelineConfig(), progress=None
+    images: ImageSet,
+    config: PipelineConfig = PipelineConfig(),
+    progress=None,
+    executor: Executor | None = None,
 ) -> PipelineResult:
     """Reconstruct an already loaded ``ImageSet`` (no files are written).
 
     progress: optional ``rich.progress.Progress``; one task per stage is added to it.
+    executor: where the per-window / per-frame jobs run (None: the one ``config.executor``
+    names, made for this run and closed after it).
     Raises ReconstructionError when too few images can be registered.
     """
+    if executor is not None:
+        return _run_pipeline(images, config, progress, executor)
+    executor = make_executor(config.executor, config.ray_address, config.ray_num_cpus)
+    try:
+        return _run_pipeline(images, config, progress, executor)
+    finally:
+        executor.close()
+
+
+def _run_pipeline(images: ImageSet, config: PipelineConfig, progress, executor: Executor) -> PipelineResult:
     stages = _Stages(progress)
     warnings: list[str] = []
     images = _with_shared_intrinsics(images, config.shared_intrinsics)
     n = len(images)
-    frontend = make_frontend(config.frontend)
+    frontend = make_frontend(config.frontend, executor)
     sequential = config.window_mode == "sequential" or (
         config.window_mode == "auto" and (images.ordered or n > config.max_exhaustive)
     )
@@ -537,8 +565,10 @@ def run_pipeline(
         reprojection_error=ref.reprojection_error,
     )
     if config.depth:
-        with stages.stage("dense depth"):
-            dense = dense_depth(recon, images.images, priors, config.depth_align, config.mvs)
+        with stages.stage("dense depth", total=int(recon.poses.registered.sum())) as advance:
+            dense = dense_depth(
+                recon, images.images, priors, config.depth_align, config.mvs, executor, advance, images.names
+            )
             recon = replace(recon, dense=dense)
     peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # KiB on Linux
     dropped = [images.names[i] for i in range(n) if not recon.poses.registered[i]]
@@ -587,7 +617,11 @@ def load_images(image_dir: Path, config: PipelineConfig) -> ImageSet:
 
 
 def reconstruct(
-    image_dir: Path, output_dir: Path | None, config: PipelineConfig = PipelineConfig(), progress=None
+    image_dir: Path,
+    output_dir: Path | None,
+    config: PipelineConfig = PipelineConfig(),
+    progress=None,
+    executor: Executor | None = None,
 ) -> PipelineResult:
     """Load ``image_dir``, reconstruct, and (unless ``output_dir`` is None) export to ``output_dir``:
     transforms.json, sparse_pc.ply, sparse/0 (COLMAP binary), images/ and depth maps if any."""
@@ -596,7 +630,7 @@ def reconstruct(
     t0 = time.perf_counter()
     images = load_images(image_dir, config)
     t_load = time.perf_counter() - t0
-    result = run_pipeline(images, config, progress)
+    result = run_pipeline(images, config, progress, executor)
     timings = {"load images": t_load, **result.timings}
     export = None
     if output_dir is not None:

@@ -16,6 +16,7 @@ Exit status of every command (README "Exit codes"):
 
 from __future__ import annotations
 
+import importlib.util
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -127,6 +128,9 @@ def _precheck(argv: Sequence[str], input_option: str, output_option: str, allow_
                 f"{input_option} {path} holds no images (looked for {' '.join(_IMAGE_EXTENSIONS)} directly "
                 "in it); pass the folder that contains the images"
             )
+    executor = _option(argv, "--executor") or _option(argv, "--pipeline.executor")
+    if executor == "ray" and importlib.util.find_spec("ray") is None:
+        return "--executor ray needs Ray: pip install 'glob3r-ns[ray]' (or run with --executor local)"
     if raw_out is not None:
         inputs = [(input_option, Path(raw_in))] if raw_in is not None else []
         try:
@@ -158,6 +162,8 @@ _RECONSTRUCT_FLAGS = (
     "--min-registered-fraction",
     "--rotation-only",
     "--no-rotation-only",
+    "--executor",
+    "--ray-address",
     "-h",
     "--help",
 )

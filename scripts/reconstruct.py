@@ -14,6 +14,7 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
+from typing import Literal
 
 import tyro
 from glob3r_ns.scripts.cli import (
@@ -84,6 +85,12 @@ class Reconstruct:
     length from the homographies; never a made-up baseline."""
     verbose: bool = False
     """Log every stage's details."""
+    executor: Literal["local", "ray"] | None = None
+    """Where the per-window frontend jobs and the per-frame dense depth run: local (this
+    process) or ray (Ray tasks; pip install glob3r-ns[ray]). Same as --pipeline.executor."""
+    ray_address: str | None = None
+    """With --executor ray: 'auto' for the cluster of `ray start --head`, or ray://HOST:10001;
+    without it a local Ray runtime is started for the run. Same as --pipeline.ray-address."""
     resume: bool = False
     """Keep each finished window's frontend output in <output>/.glob3r_cache and reuse it, so a
     killed run started again with the same command resumes after its last finished window
@@ -93,12 +100,18 @@ class Reconstruct:
         logging.basicConfig(level=logging.DEBUG if self.verbose else logging.WARNING, format="%(message)s")
         if not self.depth:
             self.pipeline = dataclasses.replace(self.pipeline, depth=False)
+        if self.executor is not None:
+            self.pipeline = dataclasses.replace(self.pipeline, executor=self.executor)
+        if self.ray_address is not None:
+            self.pipeline = dataclasses.replace(self.pipeline, ray_address=self.ray_address)
         if self.images is None:
             return self._demo()
         config = self.pipeline
         if self.resume and config.cache_dir is None:
             config = replace(config, cache_dir=self.output / ".glob3r_cache")
-        result = run_and_report(self.images, self.output, config, self.min_registered_fraction, self.rotation_only)
+        result = run_and_report(
+            self.images, self.output, config, self.min_registered_fraction, self.rotation_only
+        )
         if result is None:
             return EXIT_ERROR
         return EXIT_OK if _enough_registered(result, self.min_registered_fraction) else EXIT_LOW_REGISTRATION
@@ -151,6 +164,7 @@ def run_and_report(
 ) -> PipelineResult | None:
     """Check, reconstruct, export through ``OutputSession`` (lock, staging, manifest) and print
     the summary; None (message printed on stderr) on a user-facing error."""
+    from glob3r_ns.executor import ExecutorUnavailable, TaskError
     from glob3r_ns.export import export_reconstruction
     from glob3r_ns.image_io import check_no_duplicates, find_images
     from glob3r_ns.rotation_only import PureRotationError, handle_pure_rotation
@@ -181,7 +195,14 @@ def run_and_report(
                 export = _moved(export, session.staging, Path(output))
                 timings = {**result.timings, "export": time.perf_counter() - t_export}
                 result = dataclasses.replace(result, export=export, timings=timings)
-    except (ImageLoadError, ReconstructionError, OutputDirError, PureRotationError) as err:
+    except (
+        ImageLoadError,
+        ReconstructionError,
+        OutputDirError,
+        PureRotationError,
+        TaskError,
+        ExecutorUnavailable,
+    ) as err:
         error(str(err))
         return None
     print_summary(result, time.perf_counter() - t0, min_registered_fraction)

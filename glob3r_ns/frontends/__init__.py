@@ -23,10 +23,13 @@ FrontendConfig = (
 )
 
 
-def make_frontend(config: ClassicalFrontendConfig | Pi3XFrontendConfig) -> Frontend:
-    """The frontend described by ``config`` (loads checkpoints for learned frontends)."""
+def make_frontend(config: ClassicalFrontendConfig | Pi3XFrontendConfig, executor=None) -> Frontend:
+    """The frontend described by ``config`` (loads checkpoints for learned frontends).
+
+    executor: where the frontend runs its per-image and per-pair jobs (``glob3r_ns.executor``;
+    None: in this process, on demand)."""
     if isinstance(config, ClassicalFrontendConfig):
-        return ClassicalFrontend(config)
+        return ClassicalFrontend(config, executor)
     if isinstance(config, Pi3XFrontendConfig):
-        return make_pi3x_frontend(config)
+        return make_pi3x_frontend(config, executor)
     raise TypeError(f"unknown frontend config {type(config).__name__}")

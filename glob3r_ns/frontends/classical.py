@@ -56,6 +56,7 @@ homography is fitted only for low-parallax pairs.
 
 from __future__ import annotations
 
+import functools
 import logging
 from dataclasses import dataclass
 from typing import Literal
@@ -247,45 +248,74 @@ def _parallax_deg(R: np.ndarray, xi: np.ndarray, xj: np.ndarray) -> np.ndarray:
     return np.degrees(np.arccos(np.clip(np.sum((ri @ R.T) * rj, 1), -1.0, 1.0)))
 
 
+_SIFT: dict[tuple[int, float], cv2.SIFT] = {}
+
+
+def extract_features(image: np.ndarray, config: ClassicalFrontendConfig) -> tuple[np.ndarray, np.ndarray]:
+    """SIFT of one (H, W, 3) uint8 RGB image: (K, 2) float64 uv in working-resolution pixels
+    (+0.5 convention), strongest first, and (K, 128) float32 RootSIFT. A pure function of the
+    image and the config (OpenCV's SIFT is deterministic), so any process can compute it."""
+    key = (config.max_features, config.contrast_threshold)
+    if key not in _SIFT:
+        _SIFT[key] = cv2.SIFT_create(nfeatures=key[0], contrastThreshold=key[1])
+    grey = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
+    h, w = grey.shape
+    side = config.sift_max_side
+    if side is not None and max(h, w) > side:
+        scale = side / max(h, w)
+        grey = cv2.resize(grey, (round(w * scale), round(h * scale)), interpolation=cv2.INTER_AREA)
+    # per-axis factor from the SIFT copy back to working-resolution pixels
+    back = np.array([w / grey.shape[1], h / grey.shape[0]])
+    x0, y0, x1, y1 = _textured_box(grey)
+    kps, desc = _SIFT[key].detectAndCompute(np.ascontiguousarray(grey[y0:y1, x0:x1]), None)
+    if desc is None or len(kps) == 0:
+        return np.zeros((0, 2)), np.zeros((0, 128), np.float32)
+    order = np.argsort([-k.response for k in kps], kind="stable")  # strongest first
+    # OpenCV -> +0.5 centres, then scaled: in the +0.5 convention pixel edges sit at integers,
+    # so scaling the image scales coordinates by the same factor.
+    pts = np.array([kps[k].pt for k in order], dtype=np.float64) + (x0, y0)
+    return (pts + 0.5) * back, _rootsift(desc[order])
+
+
 class ClassicalFrontend:
-    """SIFT + RANSAC frontend (see module docstring). Keeps per-image and per-pair caches."""
+    """SIFT + RANSAC frontend (see module docstring). Keeps per-image and per-pair caches.
+
+    executor: where the per-image feature extraction and the per-pair verification run
+    (``glob3r_ns.executor``; None: on demand in this process, the reference path). With one,
+    each window first extracts the features of its frames as one batch of jobs, and every pair
+    the window is certain to verify (each keyframe with every frame, as soon as the keyframe is
+    chosen; in exhaustive windows the screening of every pair, then the candidate pairs) is
+    verified as one batch before the window reads it. Those are the pairs the reference path
+    verifies, each a pure function of its two images' features, and they enter the pair cache
+    in the order the reference path reads them, so the window's output is bit-identical.
+    """
 
     name = "classical"
 
-    def __init__(self, config: ClassicalFrontendConfig | None = None) -> None:
+    def __init__(self, config: ClassicalFrontendConfig | None = None, executor=None) -> None:
         self.config = config or ClassicalFrontendConfig()
+        self.executor = executor
         self._features: dict[int, Features] = {}
         self._pairs: dict[tuple[int, int], PairGeometry | None] = {}
         self._screen: dict[tuple[int, int], int] = {}
-        self._sift = cv2.SIFT_create(
-            nfeatures=self.config.max_features, contrastThreshold=self.config.contrast_threshold
-        )
+        # verified by the executor ahead of use; moved into _pairs when first read (so that
+        # _pairs, which self-calibration reads in order, grows as in the reference path)
+        self._ready: dict[tuple[int, int], tuple[PairGeometry | None, int | None]] = {}
+        self._shared_features: dict[int, object] = {}
+        self._shared_images: dict[int, object] = {}
 
     # ---- features -------------------------------------------------------------------------
     def features(self, images: ImageSet, i: int) -> Features:
         """SIFT features of image ``i`` (computed once, then cached)."""
         if i not in self._features:
-            grey = cv2.cvtColor(images.images[i], cv2.COLOR_RGB2GRAY)
-            h, w = grey.shape
-            side = self.config.sift_max_side
-            if side is not None and max(h, w) > side:
-                scale = side / max(h, w)
-                grey = cv2.resize(grey, (round(w * scale), round(h * scale)), interpolation=cv2.INTER_AREA)
-            # per-axis factor from the SIFT copy back to working-resolution pixels
-            back = np.array([w / grey.shape[1], h / grey.shape[0]])
-            x0, y0, x1, y1 = _textured_box(grey)
-            kps, desc = self._sift.detectAndCompute(np.ascontiguousarray(grey[y0:y1, x0:x1]), None)
-            if desc is None or len(kps) == 0:
-                uv, d = np.zeros((0, 2)), np.zeros((0, 128), np.float32)
-            else:
-                order = np.argsort([-k.response for k in kps], kind="stable")  # strongest first
-                # OpenCV -> +0.5 centres, then scaled: in the +0.5 convention pixel edges sit at
-                # integers, so scaling the image scales coordinates by the same factor.
-                pts = np.array([kps[k].pt for k in order], dtype=np.float64) + (x0, y0)
-                uv = (pts + 0.5) * back
-                d = _rootsift(desc[order])
-            self._features[i] = Features(uv, torch.from_numpy(d).to(self.config.device))
+            self._set_features(i, *extract_features(images.images[i], self.config))
         return self._features[i]
+
+    def _set_features(self, i: int, uv: np.ndarray, desc: np.ndarray) -> None:
+        desc = desc if desc.flags.writeable else desc.copy()  # e.g. read from Ray's object store
+        self._features[i] = Features(uv, torch.from_numpy(desc).to(self.config.device))
+        if self.executor is not None:  # into the executor's store once; pair jobs read it there
+            self._shared_features[i] = self.executor.share((uv, desc))
 
     # ---- matching -------------------------------------------------------------------------
     def _putative(
@@ -327,19 +357,33 @@ class ClassicalFrontend:
     def screen_count(self, images: ImageSet, i: int, j: int) -> int | None:
         """Mutual-NN + ratio matches among the ``screen_features`` strongest features of i and j
         (cached); None when screening is off or an image has too few features to screen."""
-        cfg = self.config
         key = (min(i, j), max(i, j))
         if key not in self._screen:
-            fi, fj = self.features(images, key[0]), self.features(images, key[1])
-            if cfg.screen_features <= 0 or min(fi.desc.shape[0], fj.desc.shape[0]) <= cfg.screen_features:
+            count = self._screen_features(self.features(images, key[0]), self.features(images, key[1]))
+            if count is None:
                 return None
-            self._screen[key] = int(self._putative(fi, fj, cfg.screen_features)[0].shape[0])
+            self._screen[key] = count
         return self._screen[key]
 
-    def _verify(self, images: ImageSet, i: int, j: int) -> PairGeometry | None:
+    def _screen_features(self, fi: Features, fj: Features) -> int | None:
         cfg = self.config
+        if cfg.screen_features <= 0 or min(fi.desc.shape[0], fj.desc.shape[0]) <= cfg.screen_features:
+            return None
+        return int(self._putative(fi, fj, cfg.screen_features)[0].shape[0])
+
+    def _verify(self, images: ImageSet, i: int, j: int) -> PairGeometry | None:
         fi, fj = self.features(images, i), self.features(images, j)
+        cams = images.camera_of_image
         screened = self.screen_count(images, i, j)
+        return self._verify_features(fi, fj, i, j, images.known_cameras, int(cams[i]), int(cams[j]), screened)
+
+    def _verify_features(
+        self, fi: Features, fj: Features, i: int, j: int, known, ci: int, cj: int, screened: int | None
+    ) -> PairGeometry | None:
+        """Verified geometry of (i, j) from their features: a pure function of its arguments and
+        the config (USAC / RANSAC in OpenCV reseed per call), run by ``_verify`` or a pair job.
+        known: the set's known cameras or None; ci, cj: camera indices of i and j."""
+        cfg = self.config
         if screened is not None and screened < cfg.screen_min_matches:
             return None
         ids_i, ids_j, conf = self._putative(fi, fj)
@@ -367,10 +411,8 @@ class ClassicalFrontend:
         n = int(inl.sum())
         if n < cfg.min_inliers or n < cfg.min_inlier_ratio * m:
             return None
-        known = images.known_cameras
         if known is not None:
             # Known intrinsics: essential matrix on the F inliers' normalised rays (few outliers left).
-            ci, cj = int(images.camera_of_image[i]), int(images.camera_of_image[j])
             Ki, Kj = known.K(ci), known.K(cj)
             sel = np.flatnonzero(inl)
             xi = cv2.undistortPoints(uv_i[sel].reshape(-1, 1, 2), Ki, known.params[ci, 4:8]).reshape(-1, 2)
@@ -400,8 +442,91 @@ class ClassicalFrontend:
         """Verified geometry of the unordered pair (i, j), stored with i < j; None if rejected."""
         key = (min(i, j), max(i, j))
         if key not in self._pairs:
-            self._pairs[key] = self._verify(images, *key)
+            if key in self._ready:
+                geometry, screened = self._ready.pop(key)
+                if screened is not None:
+                    self._screen.setdefault(key, screened)
+                self._pairs[key] = geometry
+            else:
+                self._pairs[key] = self._verify(images, *key)
         return self._pairs[key]
+
+    # ---- batches of jobs through the executor --------------------------------------------
+    def prefetch_features(self, images: ImageSet, frames, window: Window | None = None) -> None:
+        """Extract the features of ``frames`` not extracted yet, as one batch of executor jobs."""
+        if self.executor is None:
+            return
+        todo = sorted({int(f) for f in frames} - set(self._features))
+        if not todo:
+            return
+        for f in todo:
+            if f not in self._shared_images:
+                self._shared_images[f] = self.executor.share(images.images[f])
+        where = "" if window is None else f" (window {window.index})"
+        names = {f: images.names[f] for f in todo}
+        out = self.executor.map(
+            functools.partial(_features_job, self.config),
+            [(f, self._shared_images[f]) for f in todo],
+            describe=lambda item: f"SIFT features of image {names[item[0]]}{where}",
+        )
+        for f, (uv, desc) in zip(todo, out, strict=True):
+            self._set_features(f, uv, desc)
+
+    def prefetch_pairs(self, images: ImageSet, pairs, window: Window | None = None) -> None:
+        """Verify the pairs of ``pairs`` not verified yet, as one batch of executor jobs (their
+        results wait in ``_ready`` until ``pair`` reads them)."""
+        if self.executor is None:
+            return
+        keys = []
+        for a, b in pairs:
+            key = (min(a, b), max(a, b))
+            if key not in self._pairs and key not in self._ready and key not in keys:
+                keys.append(key)
+        if not keys:
+            return
+        self.prefetch_features(images, {f for k in keys for f in k}, window)
+        cams = images.camera_of_image
+        screened = {k: self._screen.get(k) for k in keys}
+        items = [
+            (
+                a,
+                b,
+                int(cams[a]),
+                int(cams[b]),
+                self._shared_features[a],
+                self._shared_features[b],
+                screened[(a, b)],
+            )
+            for a, b in keys
+        ]
+        where = "" if window is None else f" in window {window.index}"
+        names = images.names
+        out = self.executor.map(
+            functools.partial(_pair_job, self.config, images.known_cameras),
+            items,
+            describe=lambda it: f"verification of the pair {names[it[0]]} / {names[it[1]]}{where}",
+        )
+        self._ready.update(zip(keys, out, strict=True))
+
+    def prefetch_screens(self, images: ImageSet, pairs, window: Window | None = None) -> None:
+        """Screening counts (``screen_count``) of ``pairs`` not screened yet, as executor jobs."""
+        cfg = self.config
+        if self.executor is None or cfg.screen_features <= 0:
+            return
+        keys = sorted({(min(a, b), max(a, b)) for a, b in pairs} - set(self._screen))
+        if not keys:
+            return
+        self.prefetch_features(images, {f for k in keys for f in k}, window)
+        where = "" if window is None else f" in window {window.index}"
+        names = images.names
+        out = self.executor.map(
+            functools.partial(_screen_job, self.config),
+            [(a, b, self._shared_features[a], self._shared_features[b]) for a, b in keys],
+            describe=lambda it: f"screening of the pair {names[it[0]]} / {names[it[1]]}{where}",
+        )
+        for key, count in zip(keys, out, strict=True):
+            if count is not None:
+                self._screen[key] = count
 
     # ---- intrinsics -----------------------------------------------------------------------
     def intrinsics(self, images: ImageSet) -> dict[int, np.ndarray]:
@@ -687,19 +812,30 @@ class ClassicalFrontend:
     ) -> WindowPrediction:
         """Keyframes, verified matches (keyframe -> frame) and K priors for ``window``."""
         frames = tuple(window.frames)
+        self.prefetch_features(images, frames, window)
         pairing = self.config.pairing
         if pairing == "auto":
             pairing = "all" if (not images.ordered and len(frames) == len(images)) else "keyframes"
         if pairing == "all":
             keyframes = tuple(sorted(frames))
+            self.prefetch_screens(
+                images, [(a, b) for n, a in enumerate(keyframes) for b in keyframes[n + 1 :]], window
+            )
             pairs = self.candidate_pairs(images, keyframes)
+            self.prefetch_pairs(images, pairs, window)
         else:
             # Frames shared with the next window: the last (size - stride) frames; we cannot see
             # the plan here, so keep one keyframe in the second half of the window.
             overlap = frames[len(frames) // 2 :] if len(frames) > 2 else ()
+
+            def coverage(f: int, keys: tuple[int, ...]) -> float:
+                # every keyframe is paired with every frame below: verify its pairs in one batch
+                self.prefetch_pairs(images, [(k, g) for k in keys for g in frames if g != k], window)
+                return self.coverage(images, f, keys)
+
             keyframes = select_keyframes(
                 frames,
-                lambda f, keys: self.coverage(images, f, keys),
+                coverage,
                 self.config.keyframe_threshold,
                 previous_keyframes,
                 overlap,
@@ -712,6 +848,7 @@ class ClassicalFrontend:
                     if f != k and key not in seen:
                         seen.add(key)
                         pairs.append((k, f))
+            self.prefetch_pairs(images, pairs, window)
         geoms = [(a, b, self.pair(images, a, b)) for a, b in pairs]
         if pairing == "all":
             geoms += [(a, b, self.pair(images, a, b)) for a, b in self._extra_pairs(images, keyframes, pairs)]
@@ -749,3 +886,42 @@ class ClassicalFrontend:
             len(pairs),
         )
         return WindowPrediction(window=window, keyframes=keyframes, matches=matches, priors=priors)
+
+
+# ---- jobs run by an executor (module-level, so any process can run them) ---------------------
+_WORKER_FRONTENDS: dict[str, ClassicalFrontend] = {}
+
+
+def _worker_frontend(config: ClassicalFrontendConfig) -> ClassicalFrontend:
+    """A cache-free frontend per process and config, for its pure per-pair methods."""
+    key = repr(config)
+    if key not in _WORKER_FRONTENDS:
+        _WORKER_FRONTENDS[key] = ClassicalFrontend(config)
+    return _WORKER_FRONTENDS[key]
+
+
+def _as_features(shared, device: str) -> Features:
+    uv, desc = shared.get()  # read-only when zero-copy from Ray's object store: never written
+    return Features(uv, torch.from_numpy(desc if desc.flags.writeable else desc.copy()).to(device))
+
+
+def _features_job(config: ClassicalFrontendConfig, item) -> tuple[np.ndarray, np.ndarray]:
+    _, image = item
+    return extract_features(image.get(), config)
+
+
+def _screen_job(config: ClassicalFrontendConfig, item) -> int | None:
+    _, _, si, sj = item
+    return _worker_frontend(config)._screen_features(
+        _as_features(si, config.device), _as_features(sj, config.device)
+    )
+
+
+def _pair_job(config: ClassicalFrontendConfig, known, item) -> tuple[PairGeometry | None, int | None]:
+    """(geometry, screening count) of one pair, exactly as ``ClassicalFrontend._verify``."""
+    i, j, ci, cj, si, sj, screened = item
+    fe = _worker_frontend(config)
+    fi, fj = _as_features(si, config.device), _as_features(sj, config.device)
+    if screened is None:
+        screened = fe._screen_features(fi, fj)
+    return fe._verify_features(fi, fj, i, j, known, ci, cj, screened), screened

@@ -383,8 +383,9 @@ class Pi3XClassicalFrontend:
         )
 
 
-def make_pi3x_frontend(config: Pi3XFrontendConfig) -> Pi3XFrontend | Pi3XClassicalFrontend:
-    """Load the checkpoints ``config`` names and build the frontend of its mode."""
+def make_pi3x_frontend(config: Pi3XFrontendConfig, executor=None) -> Pi3XFrontend | Pi3XClassicalFrontend:
+    """Load the checkpoints ``config`` names and build the frontend of its mode (``executor``:
+    where the classical tracks of mode 'priors-classical' run their jobs)."""
     device = _device(config.device)
     if config.mode == "dense" and config.matching_checkpoint is None:
         raise ValueError(
@@ -395,4 +396,4 @@ def make_pi3x_frontend(config: Pi3XFrontendConfig) -> Pi3XFrontend | Pi3XClassic
     if config.mode == "dense":
         head = load_matching_head(config.matching_checkpoint, device)
         return Pi3XFrontend(backbone, head, config)
-    return Pi3XClassicalFrontend(backbone, ClassicalFrontend(config.classical), config)
+    return Pi3XClassicalFrontend(backbone, ClassicalFrontend(config.classical, executor), config)

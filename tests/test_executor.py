@@ -1,0 +1,215 @@
+"""The executor seam (``glob3r_ns.executor``): local and Ray give the same results.
+
+The Ray tests share one local Ray runtime of 2 CPUs per module and skip when ray is not
+installed (``pip install glob3r-ns[ray]``; ``make setup`` installs it).
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+import signal
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from glob3r_ns.executor import LocalExecutor, TaskError
+from glob3r_ns.frontends.classical import ClassicalFrontend
+from glob3r_ns.pipeline import PipelineConfig, load_images, run_pipeline
+from glob3r_ns.synthetic import SyntheticConfig, render_scene, write_scene
+from glob3r_ns.windows import plan_windows
+
+DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+
+
+def _square(x: int) -> int:
+    return x * x
+
+
+def _slow_square(x: int) -> int:
+    time.sleep(0.05 * (4 - x))  # later items finish first
+    return x * x
+
+
+def _fail_on_three(x: int) -> int:
+    if x == 3:
+        raise ValueError("three is not allowed")
+    return x
+
+
+def _die_once(marker: str, fn, item):
+    """``fn(item)``, but the first call anywhere kills its own worker process (SIGKILL)."""
+    try:
+        fd = os.open(marker, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+    except FileExistsError:
+        return fn(item)
+    os.close(fd)
+    os.kill(os.getpid(), signal.SIGKILL)
+    raise AssertionError("unreachable")
+
+
+def _raise_on_pair_of(frame: int, fn, item):
+    """``fn(item)``, but a pair-verification job (items of 7 fields) of ``frame`` raises."""
+    if len(item) == 7 and frame in item[:2]:
+        raise RuntimeError("injected failure")
+    return fn(item)
+
+
+class _Faulty:
+    """An executor that wraps the ``fn`` of its ``at``-th ``map`` call (every call when None: a
+    fault injected into a stage's jobs) and otherwise forwards to ``inner``."""
+
+    def __init__(self, inner, wrap, at: int | None) -> None:
+        self.inner, self.wrap, self.at, self.calls = inner, wrap, at, 0
+        self.stats = inner.stats
+
+    def share(self, value):
+        return self.inner.share(value)
+
+    def map(self, fn, items, **kw):
+        self.calls += 1
+        if self.at is None or self.calls == self.at:
+            fn = functools.partial(self.wrap, fn)
+        return self.inner.map(fn, items, **kw)
+
+    def close(self) -> None:
+        pass
+
+
+@pytest.fixture(scope="module")
+def ray_executor():
+    ray = pytest.importorskip("ray")
+    from glob3r_ns.executor import RayExecutor
+
+    # this module's helpers travel by value (the workers need not import the tests package)
+    ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])
+    ray.init(num_cpus=2, include_dashboard=False, logging_level="ERROR")
+    try:
+        yield RayExecutor()
+    finally:
+        ray.shutdown()
+
+
+@pytest.fixture(scope="module")
+def orbit(tmp_path_factory) -> Path:
+    folder = tmp_path_factory.mktemp("orbit")
+    write_scene(render_scene(SyntheticConfig(num_images=14, width=320, height=240, seed=3)), folder)
+    return folder / "images"
+
+
+def _max_pose_difference(a, b) -> float:
+    pa, pb = a.reconstruction.poses, b.reconstruction.poses
+    assert np.array_equal(pa.registered, pb.registered)
+    return float(max(np.abs(pa.R - pb.R).max(), np.abs(pa.t - pb.t).max()))
+
+
+# ------------------------------------------------------------------------------ local
+
+
+def test_local_map_keeps_order_and_names_the_failed_item():
+    ex = LocalExecutor()
+    done = []
+    assert ex.map(_square, [3, 1, 2], on_done=done.append) == [9, 1, 4]
+    assert done == [1, 1, 1]
+    with pytest.raises(ValueError, match="three") as err:
+        ex.map(_fail_on_three, [1, 3], describe=lambda x: f"item {x} (window 7)")
+    assert "item 3 (window 7)" in "".join(err.value.__notes__)
+
+
+def test_frontend_with_an_executor_equals_the_reference_path(orbit):
+    """Batched features and pair verification (LocalExecutor) give the same windows as the
+    on-demand reference path, pair cache order included (self-calibration reads it)."""
+    images = load_images(orbit, PipelineConfig())
+    plan = plan_windows(len(images), images.ordered, "auto", 8, None, 80)
+    ref, fast = ClassicalFrontend(), ClassicalFrontend(executor=LocalExecutor())
+    keys: tuple[int, ...] = ()
+    for window in plan.windows:
+        a, b = ref.predict(images, window, keys), fast.predict(images, window, keys)
+        assert a.keyframes == b.keyframes and len(a.matches) == len(b.matches)
+        for ma, mb in zip(a.matches, b.matches, strict=True):
+            assert (ma.i, ma.j) == (mb.i, mb.j)
+            assert np.array_equal(ma.R_ji, mb.R_ji) and np.array_equal(ma.kp_i, mb.kp_i)
+        for f in a.priors:
+            assert np.array_equal(a.priors[f].K, b.priors[f].K)
+        keys = tuple(sorted(set(keys) | set(a.keyframes)))
+    assert list(ref._pairs) == list(fast._pairs) and not fast._ready
+
+
+# ------------------------------------------------------------------------------ ray
+
+
+def test_ray_map_streams_and_assembles_in_item_order(ray_executor):
+    done = []
+    t0 = time.perf_counter()
+    out = ray_executor.map(_slow_square, [0, 1, 2, 3], on_done=done.append, batch=1)
+    assert out == [0, 1, 4, 9]
+    assert sum(done) == 4 and len(done) == 4  # one call per finished task
+    assert time.perf_counter() - t0 < 10.0
+
+
+def test_ray_task_error_names_the_item(ray_executor):
+    with pytest.raises(TaskError, match=r"item 3 \(window 7\) failed: ValueError: three is not allowed"):
+        ray_executor.map(_fail_on_three, [1, 2, 3], describe=lambda x: f"item {x} (window 7)")
+
+
+def test_ray_pipeline_equals_local_on_the_synthetic_orbit(ray_executor, orbit):
+    cfg = PipelineConfig()
+    images = load_images(orbit, cfg)
+    local = run_pipeline(images, cfg)
+    remote = run_pipeline(images, cfg, executor=ray_executor)
+    diff = _max_pose_difference(local, remote)
+    print(f"synthetic orbit: max |pose local - pose ray| = {diff:.3g}")
+    assert diff <= 1e-6
+    dl, dr = local.reconstruction.dense, remote.reconstruction.dense
+    assert sorted(dl.depth) == sorted(dr.depth) and dl.depth
+    for i in dl.depth:  # dense depth per frame through the same executor
+        np.testing.assert_allclose(dr.depth[i], dl.depth[i], rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.realdata
+def test_ray_pipeline_equals_local_on_strecha_entry(ray_executor):
+    folder = DATA / "strecha_entry_p10" / "images"
+    if not folder.is_dir():
+        pytest.skip("../shared/data/strecha_entry_p10 not present")
+    cfg = replace(PipelineConfig(), depth=False)
+    images = load_images(folder, cfg)
+    local = run_pipeline(images, cfg)
+    remote = run_pipeline(images, cfg, executor=ray_executor)
+    diff = _max_pose_difference(local, remote)
+    print(f"strecha_entry_p10: max |pose local - pose ray| = {diff:.3g}")
+    assert diff <= 1e-6
+
+
+def test_a_killed_worker_is_retried_and_the_result_is_unchanged(ray_executor, orbit, tmp_path):
+    """The second batch of frontend jobs kills its worker process on its first attempt; Ray
+    reruns the task on another worker and the poses equal an undisturbed run's."""
+    cfg = replace(PipelineConfig(), depth=False)
+    images = load_images(orbit, cfg)
+    clean = run_pipeline(images, cfg, executor=ray_executor)
+    marker = str(tmp_path / "killed")
+    faulty = _Faulty(ray_executor, functools.partial(_die_once, marker), at=2)
+    hit = run_pipeline(images, cfg, executor=faulty)
+    assert os.path.exists(marker)  # the kill happened
+    assert _max_pose_difference(clean, hit) == 0.0
+
+
+def test_a_failed_job_names_window_and_images_and_the_rerun_resumes(ray_executor, orbit, tmp_path):
+    """A job that raises stops the run with the window and image names; the windows finished
+    before it are in the cache, and the rerun reads them and equals an uninterrupted run."""
+    cfg = replace(PipelineConfig(window_size=6), depth=False, cache_dir=tmp_path / "cache")
+    images = load_images(orbit, cfg)
+    name = images.names[7]
+    broken = _Faulty(ray_executor, functools.partial(_raise_on_pair_of, 7), at=None)
+    with pytest.raises(TaskError) as err:
+        run_pipeline(images, cfg, executor=broken)
+    message = str(err.value)
+    assert "window" in message and name in message and "injected failure" in message
+    finished = len(list((tmp_path / "cache").glob("*.pkl")))
+    assert finished >= 1
+    resumed = run_pipeline(images, cfg, executor=ray_executor)
+    fresh = run_pipeline(images, replace(cfg, cache_dir=None))
+    assert _max_pose_difference(resumed, fresh) == 0.0
