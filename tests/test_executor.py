@@ -19,6 +19,7 @@ import pytest
 
 from glob3r_ns.executor import LocalExecutor, TaskError
 from glob3r_ns.frontends.classical import ClassicalFrontend
+from glob3r_ns.mvs import MVSConfig
 from glob3r_ns.pipeline import PipelineConfig, load_images, run_pipeline
 from glob3r_ns.synthetic import SyntheticConfig, render_scene, write_scene
 from glob3r_ns.windows import plan_windows
@@ -97,7 +98,7 @@ def ray_executor():
 @pytest.fixture(scope="module")
 def orbit(tmp_path_factory) -> Path:
     folder = tmp_path_factory.mktemp("orbit")
-    write_scene(render_scene(SyntheticConfig(num_images=14, width=320, height=240, seed=3)), folder)
+    write_scene(render_scene(SyntheticConfig(num_images=12, width=240, height=180, seed=3)), folder)
     return folder / "images"
 
 
@@ -157,7 +158,7 @@ def test_ray_task_error_names_the_item(ray_executor):
 
 
 def test_ray_pipeline_equals_local_on_the_synthetic_orbit(ray_executor, orbit):
-    cfg = PipelineConfig()
+    cfg = PipelineConfig(mvs=MVSConfig(num_planes=16))  # a coarse sweep keeps the test short
     images = load_images(orbit, cfg)
     local = run_pipeline(images, cfg)
     remote = run_pipeline(images, cfg, executor=ray_executor)
@@ -200,7 +201,7 @@ def test_a_killed_worker_is_retried_and_the_result_is_unchanged(ray_executor, or
 def test_a_failed_job_names_window_and_images_and_the_rerun_resumes(ray_executor, orbit, tmp_path):
     """A job that raises stops the run with the window and image names; the windows finished
     before it are in the cache, and the rerun reads them and equals an uninterrupted run."""
-    cfg = replace(PipelineConfig(window_size=6), depth=False, cache_dir=tmp_path / "cache")
+    cfg = PipelineConfig(window_size=6, depth=False, cache_dir=tmp_path / "cache")
     images = load_images(orbit, cfg)
     name = images.names[7]
     broken = _Faulty(ray_executor, functools.partial(_raise_on_pair_of, 7), at=None)
