@@ -229,7 +229,11 @@ class RayExecutor:
         self.stats = ExecutorStats()
         self._started = False
         if not ray.is_initialized():
-            kwargs: dict[str, Any] = {"include_dashboard": False, "logging_level": logging.WARNING}
+            kwargs: dict[str, Any] = {
+                "include_dashboard": False,
+                "logging_level": logging.WARNING,
+                "log_to_driver": False,  # worker logs stay in Ray's log folder, off the progress bars
+            }
             if address is None:
                 kwargs["num_cpus"] = num_cpus
             ray.init(address=address, **kwargs)

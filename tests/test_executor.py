@@ -9,6 +9,7 @@ from __future__ import annotations
 import functools
 import os
 import signal
+import subprocess
 import sys
 import time
 from dataclasses import replace
@@ -214,3 +215,50 @@ def test_a_failed_job_names_window_and_images_and_the_rerun_resumes(ray_executor
     resumed = run_pipeline(images, cfg, executor=ray_executor)
     fresh = run_pipeline(images, replace(cfg, cache_dir=None))
     assert _max_pose_difference(resumed, fresh) == 0.0
+
+
+# ------------------------------------------------------------------------------ without ray
+
+
+def test_the_core_never_imports_ray():
+    code = (
+        "import sys\n"
+        "from glob3r_ns.executor import make_executor\n"
+        "import glob3r_ns.pipeline, glob3r_ns.frontends.classical, glob3r_ns.mvs\n"
+        "assert make_executor('local').map(abs, [-2, 3]) == [2, 3]\n"
+        "assert 'ray' not in sys.modules, 'ray imported'\n"
+    )
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=False)
+    assert res.returncode == 0, res.stderr
+
+
+def test_missing_ray_is_an_error_that_says_what_to_install(monkeypatch):
+    from glob3r_ns.scripts import cli
+
+    from glob3r_ns.executor import ExecutorUnavailable, make_executor
+
+    monkeypatch.setitem(sys.modules, "ray", None)  # import ray -> ImportError
+    with pytest.raises(ExecutorUnavailable, match=r"pip install 'glob3r-ns\[ray\]'"):
+        make_executor("ray")
+    monkeypatch.setattr(cli.importlib.util, "find_spec", lambda name: None)
+    for flag in ("--executor", "--pipeline.executor"):
+        problem = cli._precheck([flag, "ray"], "--images", "--output", allow_video=False)
+        assert problem is not None and "pip install 'glob3r-ns[ray]'" in problem
+    assert cli._precheck(["--executor", "local"], "--images", "--output", allow_video=False) is None
+
+
+def test_both_commands_take_the_executor_flags():
+    import tyro
+    from glob3r_ns.scripts.cli import _RECONSTRUCT_FLAGS
+    from glob3r_ns.scripts.process_data import ProcessGlob3r
+    from glob3r_ns.scripts.reconstruct import Reconstruct
+
+    rec = tyro.cli(Reconstruct, args=["--executor", "ray", "--ray-address", "auto"])
+    assert (rec.executor, rec.ray_address) == ("ray", "auto")
+    assert {"--executor", "--ray-address"} <= set(_RECONSTRUCT_FLAGS)
+    rec = tyro.cli(Reconstruct, args=["--pipeline.executor", "ray", "--pipeline.ray-num-cpus", "2"])
+    assert (rec.pipeline.executor, rec.pipeline.ray_num_cpus) == ("ray", 2)
+    proc = tyro.cli(
+        ProcessGlob3r, args=["--data", ".", "--output-dir", "o", "--executor", "ray", "--ray-address", "auto"]
+    )
+    assert (proc.pipeline.executor, proc.pipeline.ray_address) == ("ray", "auto")
