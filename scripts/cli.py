@@ -12,10 +12,19 @@ Exit status of every command (README "Exit codes"):
     3    ran and wrote its outputs, but registered fewer images than --min-registered-fraction
     4    the demo (no --images / --data) ran, but its pose error is over the documented bound
     130  interrupted (Ctrl-C): temporary files removed, the previous outputs left as they were
+    143  terminated (SIGTERM, e.g. ``kill`` or a job scheduler): the same clean-up as Ctrl-C
+
+``glob3r-ns reconstruct --help`` and ``ns-process-data glob3r --help`` print the snapshot that
+``help_text`` keeps in ``scripts/help/`` (tyro's own text, rendered once); the snapshot's option
+names and choices also let a misspelt option or a bad choice fail here, before torch.
 """
 
 from __future__ import annotations
 
+import difflib
+import os
+import re
+import signal
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -26,6 +35,7 @@ __all__ = [
     "EXIT_DEMO_POSE_ERROR",
     "EXIT_ERROR",
     "EXIT_INTERRUPTED",
+    "EXIT_TERMINATED",
     "EXIT_LOW_REGISTRATION",
     "EXIT_OK",
     "EXIT_USAGE",
@@ -42,6 +52,7 @@ EXIT_USAGE = 2
 EXIT_LOW_REGISTRATION = 3
 EXIT_DEMO_POSE_ERROR = 4
 EXIT_INTERRUPTED = 130
+EXIT_TERMINATED = 143
 
 _IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp", ".webp")  # image_io's list
 _VIDEO_EXTENSIONS = (".mp4", ".mov", ".avi", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg", ".wmv", ".mts")
@@ -72,15 +83,38 @@ def error(message: str) -> None:
     sys.stderr.flush()
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised where the program is so that the same clean-up as Ctrl-C runs."""
+
+
+def _raise_terminated(signum, frame) -> None:
+    raise Terminated
+
+
 def run_guarded(main: Callable[[], int]) -> None:
-    """Run ``main`` and exit with its status; Ctrl-C is one line on stderr and status 130 (the
-    commands remove their temporary files on the way out)."""
+    """Run ``main`` and exit with its status; Ctrl-C is one line on stderr and status 130, SIGTERM
+    the same with status 143 (the commands remove their temporary files on the way out); a closed
+    pipe (``| head``) ends quietly."""
+    try:
+        signal.signal(signal.SIGTERM, _raise_terminated)
+    except ValueError:  # not the main thread (a caller embedding us): leave its handlers alone
+        pass
     try:
         code = main()
+    except Terminated:
+        sys.stderr.write("\nterminated: temporary files removed, earlier outputs left as they were\n")
+        sys.stderr.flush()
+        code = EXIT_TERMINATED
     except KeyboardInterrupt:
         sys.stderr.write("\ninterrupted: temporary files removed, earlier outputs left as they were\n")
         sys.stderr.flush()
         code = EXIT_INTERRUPTED
+    except BrokenPipeError:
+        # The reader went away; point stdout at /dev/null so the interpreter's final flush is
+        # quiet too (the Python docs' recipe for SIGPIPE).
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        code = EXIT_OK
     sys.exit(code)
 
 
@@ -138,6 +172,61 @@ def _precheck(argv: Sequence[str], input_option: str, output_option: str, allow_
     return None
 
 
+# ----------------------------------------------------------------------------- help snapshots
+
+_HELP_DIR = Path(__file__).resolve().parent / "help"  # written by help_text.py
+_OPTION_LINE = re.compile(r"^\u2502 (-{1,2}[\w.-]+(?:, -{1,2}[\w.-]+)*)(?: (\S+))?")
+_CHOICES = re.compile(r"^\{([^{}|]*)\}$")
+
+
+def _help_snapshot(name: str) -> str | None:
+    """The kept ``--help`` text of a command (``help_text.COMMANDS``), or None when absent."""
+    try:
+        return (_HELP_DIR / name).read_text(encoding="utf-8")
+    except OSError:
+        return None
+
+
+def _snapshot_options(text: str) -> dict[str, tuple[str, ...] | None]:
+    """Option name -> its choices (None: any value) from a help snapshot's option lines."""
+    options: dict[str, tuple[str, ...] | None] = {}
+    for line in text.splitlines():
+        m = _OPTION_LINE.match(line)
+        if m is None:
+            continue
+        choices = _CHOICES.match(m.group(2) or "")
+        for name in m.group(1).split(", "):
+            options[name] = tuple(choices.group(1).split(",")) if choices else None
+    return options
+
+
+def _check_options(argv: Sequence[str], text: str, skip: tuple[str, ...], help_call: str) -> str | None:
+    """The first option of ``argv`` the snapshot ``text`` does not know, or the first choice it
+    does not allow, as a message; None when every option checks. Options under ``skip`` (a
+    subcommand's own, listed only in its help) and everything after a subcommand selector
+    (``pipeline.frontend:pi3x``) are left to tyro."""
+    options = _snapshot_options(text)
+    for k, arg in enumerate(argv):
+        if not arg.startswith("-"):
+            if ":" in arg:
+                break
+            continue
+        raw, eq, value = arg.partition("=")
+        key = raw[:2] + raw[2:].replace("_", "-")  # tyro takes underscores for dashes
+        if key.startswith(skip):
+            continue
+        if key not in options:
+            close = difflib.get_close_matches(key, list(options), n=1)
+            hint = f" (did you mean {close[0]}?)" if close else ""
+            return f"unknown option {raw}{hint}; see {help_call}"
+        choices = options[key]
+        if choices is not None:
+            value = value if eq else (argv[k + 1] if k + 1 < len(argv) else "")
+            if value not in choices:
+                return f"{raw} {value!r} is not one of {', '.join(choices)}; see {help_call}"
+    return None
+
+
 # ----------------------------------------------------------------------------- glob3r-ns
 
 _RECONSTRUCT_HELP = """\
@@ -176,16 +265,29 @@ def reconstruct_entrypoint(argv: Sequence[str] | None = None) -> None:
             error(f"unknown subcommand {argv[0]!r}; the subcommand is reconstruct (glob3r-ns --help)")
             return EXIT_USAGE
         rest = argv[1:]
+        snapshot = _help_snapshot("glob3r-ns-reconstruct.txt")
+        if rest in (["-h"], ["--help"]) and snapshot is not None:
+            sys.stdout.write(snapshot)
+            return EXIT_OK
         if "-h" not in rest and "--help" not in rest:
-            for arg in rest:
-                key = arg.partition("=")[0].replace("_", "-")
-                if (
-                    arg.startswith("-")
-                    and key not in _RECONSTRUCT_FLAGS
-                    and not key.startswith(_RECONSTRUCT_GROUPS)
-                ):
-                    error(f"unknown option {arg.partition('=')[0]}; see glob3r-ns reconstruct --help")
-                    return EXIT_USAGE
+            if snapshot is not None:
+                problem = _check_options(
+                    rest, snapshot, ("--pipeline.frontend.",), "glob3r-ns reconstruct --help"
+                )
+            else:
+                problem = next(
+                    (
+                        f"unknown option {arg.partition('=')[0]}; see glob3r-ns reconstruct --help"
+                        for arg in rest
+                        if arg.startswith("-")
+                        and arg.partition("=")[0].replace("_", "-") not in _RECONSTRUCT_FLAGS
+                        and not arg.partition("=")[0].replace("_", "-").startswith(_RECONSTRUCT_GROUPS)
+                    ),
+                    None,
+                )
+            if problem is not None:
+                error(problem)
+                return EXIT_USAGE
             problem = _precheck(rest, "--images", "--output", allow_video=False)
             if problem is not None:
                 error(problem)
@@ -206,7 +308,16 @@ def process_data_entrypoint(argv: Sequence[str] | None = None) -> None:
     argv = list(sys.argv[1:] if argv is None else argv)
 
     def main() -> int:
+        snapshot = _help_snapshot("ns-process-data-glob3r.txt") if argv[:1] == ["glob3r"] else None
+        if argv[1:] in (["-h"], ["--help"]) and snapshot is not None:
+            sys.stdout.write(snapshot)
+            return EXIT_OK
         if argv and argv[0] == "glob3r" and "-h" not in argv and "--help" not in argv:
+            if snapshot is not None:
+                problem = _check_options(argv[1:], snapshot, ("--frontend.",), "ns-process-data glob3r --help")
+                if problem is not None:
+                    error(problem)
+                    return EXIT_USAGE
             problem = _precheck(argv[1:], "--data", "--output-dir", allow_video=True)
             frames = _option(argv[1:], "--num-frames-target")
             if problem is None and frames is not None and frames.lstrip("-").isdigit() and int(frames) < 2:

@@ -42,3 +42,36 @@ def test_help_lists_options():
     assert res.returncode == 0
     for opt in ("--images", "--output", "--pipeline.window-size", "--pipeline.intrinsics"):
         assert opt in res.stdout
+
+
+@pytest.mark.parametrize("name", ["glob3r-ns-reconstruct.txt", "ns-process-data-glob3r.txt"])
+def test_help_snapshot_is_current(name):
+    """The --help text cli.py prints without torch is what tyro prints now (else regenerate it:
+    `.venv/bin/python -m glob3r_ns.scripts.help_text`)."""
+    from glob3r_ns.scripts import help_text
+
+    kept = (help_text.HELP_DIR / name).read_text(encoding="utf-8")
+    assert help_text.render(*help_text.COMMANDS[name]) == kept, (
+        f"scripts/help/{name} is stale: run .venv/bin/python -m glob3r_ns.scripts.help_text"
+    )
+
+
+def test_closed_pipe_is_quiet():
+    """`glob3r-ns ... | head -1`: a reader that goes away ends the command quietly, no
+    BrokenPipeError traceback (1 MB of output: more than a pipe buffers, so the write must fail)."""
+    code = (
+        "import sys; from glob3r_ns.scripts.cli import run_guarded\n"
+        "def main():\n"
+        "    for _ in range(1000):\n"
+        "        sys.stdout.write('x' * 1023 + '\\n')\n"
+        "    return 0\n"
+        "run_guarded(main)\n"
+    )
+    proc = subprocess.Popen(
+        [sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE, bufsize=0
+    )
+    assert proc.stdout.read(16) == b"x" * 16
+    proc.stdout.close()
+    stderr = proc.stderr.read().decode()
+    assert proc.wait(timeout=60) == 0
+    assert "Traceback" not in stderr and "BrokenPipe" not in stderr

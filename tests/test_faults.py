@@ -401,16 +401,19 @@ def test_sigkill_at_random_points_then_rerun(tmp_path, scene, baseline, memo, mo
     assert _hashes(scene) == inputs
 
 
-def test_sigint_is_one_line_and_exit_130(tmp_path, scene, baseline):
+@pytest.mark.parametrize(
+    ("sig", "code", "word"), [(signal.SIGINT, 130, "interrupted"), (signal.SIGTERM, 143, "terminated")]
+)
+def test_sigint_and_sigterm_are_one_line_and_clean(tmp_path, scene, baseline, sig, code, word):
     out = _previous(baseline, tmp_path)
     before, inputs = _hashes(out), _hashes(scene)
     proc = _start(out, scene)
     _wait_for_staging(proc, out)
-    proc.send_signal(signal.SIGINT)
+    proc.send_signal(sig)
     _stdout, stderr = proc.communicate(timeout=120)
-    assert proc.returncode == 130
+    assert proc.returncode == code
     lines = [line for line in stderr.splitlines() if line.strip()]
-    assert len(lines) == 1 and lines[0].startswith("interrupted"), stderr
+    assert len(lines) == 1 and lines[0].startswith(word), stderr
     assert _hashes(out) == before and _hashes(scene) == inputs  # staging and lock removed
 
 
@@ -614,8 +617,9 @@ def test_eval_compare_fails_when_a_method_failed(tmp_path, capsys, monkeypatch):
 
 
 def test_help_and_bad_arguments_answer_before_torch(tmp_path):
-    """`glob3r-ns --help` and calls with a bad path finish before torch is imported (issue 13
-    asks < 1.5 s on a 2-core CPU; the bound here is generous for a loaded machine)."""
+    """`glob3r-ns --help`, the subcommands' --help (the kept snapshot) and calls with a bad path,
+    a misspelt nested option or a bad choice finish before torch is imported (issue 13 asks
+    < 1.5 s on a 2-core CPU; the bound here is generous for a loaded machine)."""
     calls = [
         (["glob3r-ns", "--help"], 0, "reconstruct"),
         (
@@ -623,7 +627,20 @@ def test_help_and_bad_arguments_answer_before_torch(tmp_path):
             1,
             "does not exist",
         ),
+        (["glob3r-ns", "reconstruct", "--help"], 0, "--pipeline.window-size INT"),
+        (["ns-process-data", "glob3r", "--help"], 0, "--output-dir PATH"),
         (["glob3r-ns", "reconstruct", "--imagez", "x"], 2, "unknown option --imagez"),
+        (
+            ["glob3r-ns", "reconstruct", "--pipeline.windw-size", "3"],
+            2,
+            "unknown option --pipeline.windw-size (did you mean --pipeline.window-size?)",
+        ),
+        (
+            ["glob3r-ns", "reconstruct", "--pipeline.window_mode=loop", "--output", str(tmp_path / "o")],
+            2,
+            "--pipeline.window_mode 'loop' is not one of auto, sequential, exhaustive",
+        ),
+        (["ns-process-data", "glob3r", "--camera-model", "FISHEYE"], 2, "'FISHEYE' is not one of"),
         (
             [
                 "ns-process-data",
