@@ -406,11 +406,17 @@ def run_pipeline(
     """
     if executor is not None:
         return _run_pipeline(images, config, progress, executor)
+    t0 = time.perf_counter()
     executor = make_executor(config.executor, config.ray_address, config.ray_num_cpus)
+    t_start = time.perf_counter() - t0
     try:
-        return _run_pipeline(images, config, progress, executor)
+        result = _run_pipeline(images, config, progress, executor)
     finally:
         executor.close()
+    if config.executor == "local":
+        return result
+    # connecting to / starting Ray and its workers is part of the run's time
+    return replace(result, timings={f"start {config.executor}": t_start, **result.timings})
 
 
 def _run_pipeline(images: ImageSet, config: PipelineConfig, progress, executor: Executor) -> PipelineResult:
