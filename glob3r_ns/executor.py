@@ -290,7 +290,7 @@ class RayExecutor:
                         on_done(len(span))
         except BaseException:
             for ref in waiting:  # a failed or interrupted map leaves no work behind
-                ray.cancel(ref, force=True)
+                ray.cancel(ref)
             raise
         self.stats.map_seconds += time.perf_counter() - t0
         return results
