@@ -1,11 +1,12 @@
 """Local executor against Ray with 2 workers: frontend stage time, whole-run time, overhead.
 
     .venv/bin/python benchmarks/bench_ray.py [--sets orbit400 tum_fr1_rpy] [--workers 2]
-        [--depth] [--work /tmp/glob3r_ray]
+        [--depth] [--work /tmp/glob3r_ray] [--json out.json]
 
-Sets: ``orbit400``, the synthetic 'ring' scene filmed by a closed 360-degree orbit of 400
-frames at 320x240 (rendered once into ``--work``, as in ``bench_scale.py``), and
-``tum_fr1_rpy`` (238 frames, ../shared/data). Each set is reconstructed twice with default
+Sets: ``orbitN`` (``orbit400`` by default), the synthetic 'ring' scene filmed by a closed
+360-degree orbit of N frames at 320x240 (rendered once into ``--work``, as in
+``bench_scale.py``), and any set of ../shared/data by name (``tum_fr1_rpy``: 238 frames; its
+``images/`` or ``rgb/`` folder). Each set is reconstructed twice with default
 options, ``--executor local`` and ``--executor ray`` (a local Ray runtime of ``--workers`` CPUs
 started for the run), each in a fresh subprocess. Dense depth is off unless ``--depth``.
 
@@ -30,7 +31,7 @@ DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 FRONTEND_STAGES = ("retrieval", "frontend (classical)", "loop windows")
 
 
-def _render_orbit(folder: Path, n: int = 400) -> Path:
+def _render_orbit(folder: Path, n: int) -> Path:
     from glob3r_ns.synthetic import SyntheticConfig, render_scene, write_scene
 
     if not (folder / "transforms.json").exists():
@@ -101,6 +102,7 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--depth", action="store_true")
     ap.add_argument("--work", type=Path, default=Path("/tmp/glob3r_ray"))
+    ap.add_argument("--json", type=Path, help="also write every run's numbers here")
     ap.add_argument("--worker", choices=["local", "ray"], help=argparse.SUPPRESS)
     ap.add_argument("--image-dir", type=Path, help=argparse.SUPPRESS)
     args = ap.parse_args()
@@ -109,13 +111,18 @@ def main() -> None:
         return
     import numpy as np
 
-    rows = []
+    rows, runs = [], {}
+    header = (
+        f"{'set':<14}{'front loc':>10}{'front ray':>10}{'ratio':>7}{'run loc':>9}{'run ray':>9}{'ratio':>7}"
+        f"{'ray start':>10}{'tasks':>7}{'ms/task':>8}{'overhead':>9}{'max dpose':>11}"
+    )
     for name in args.sets:
-        if name == "orbit400":
-            image_dir = _render_orbit(args.work / "ring_400_320x240")
+        if name.startswith("orbit") and name[5:].isdigit():
+            n = int(name[5:])
+            image_dir = _render_orbit(args.work / f"ring_{n}_320x240", n)
         else:
-            image_dir = DATA / name / "images"
-            if not image_dir.is_dir():
+            image_dir = next((DATA / name / d for d in ("images", "rgb") if (DATA / name / d).is_dir()), None)
+            if image_dir is None:
                 print(f"{name}: not found under {DATA}, skipped")
                 continue
         local = _run("local", image_dir, args.workers, args.depth)
@@ -132,6 +139,9 @@ def main() -> None:
         )
         per_task = ray["noop_task_seconds"]
         share = ray["tasks"] * per_task / (args.workers * front["r"])
+        runs[name] = {"local": local, "ray": ray}
+        if args.json is not None:
+            args.json.write_text(json.dumps(runs))
         rows.append(
             (
                 name,
@@ -147,17 +157,20 @@ def main() -> None:
                 same_reg,
             )
         )
+        print(f"{header}\n{_row(rows[-1])}", flush=True)  # each set as soon as it is done
     print(f"\nlocal vs Ray ({args.workers} workers), dense depth {'on' if args.depth else 'off'}; seconds")
-    print(
-        f"{'set':<14}{'front loc':>10}{'front ray':>10}{'ratio':>7}{'run loc':>9}{'run ray':>9}{'ratio':>7}"
-        f"{'ray start':>10}{'tasks':>7}{'ms/task':>8}{'overhead':>9}{'max dpose':>11}"
+    print(header)
+    for row in rows:
+        print(_row(row))
+
+
+def _row(row) -> str:
+    name, fl, fr, sl, sr, start, tasks, per_task, share, diff, same_reg = row
+    return (
+        f"{name:<14}{fl:>10.1f}{fr:>10.1f}{fl / fr:>7.2f}{sl:>9.1f}{sr:>9.1f}{sl / sr:>7.2f}"
+        f"{start:>10.1f}{tasks:>7d}{1000 * per_task:>8.1f}{100 * share:>8.1f}%{diff:>11.2g}"
+        + ("" if same_reg else "  (registered sets differ)")
     )
-    for name, fl, fr, sl, sr, start, tasks, per_task, share, diff, same_reg in rows:
-        print(
-            f"{name:<14}{fl:>10.1f}{fr:>10.1f}{fl / fr:>7.2f}{sl:>9.1f}{sr:>9.1f}{sl / sr:>7.2f}"
-            f"{start:>10.1f}{tasks:>7d}{1000 * per_task:>8.1f}{100 * share:>8.1f}%{diff:>11.2g}"
-            + ("" if same_reg else "  (registered sets differ)")
-        )
 
 
 if __name__ == "__main__":
