@@ -26,6 +26,7 @@ __all__ = [
     "check_depth_scale",
     "dense_depth",
     "fit_depth_scale",
+    "keyframe_scale_sources",
     "sparse_depths",
 ]
 
@@ -141,11 +142,13 @@ def dense_depth(
     priors: dict[int, FramePrior],
     align: DepthAlignConfig = DepthAlignConfig(),
     mvs=None,
+    scale_from: dict[int, int] | None = None,
 ) -> DenseDepth | None:
     """Dense depth and confidence of every registered image, in scene units.
 
     images: (H, W, 3) uint8 at working resolution. priors: a learned frontend's depth per image
-    (may be empty). With priors: RANSAC-aligned prior depth, confidence from the multi-view
+    (may be empty). With priors: RANSAC-aligned prior depth (``scale_from``: frames inheriting
+    their keyframe's scale, see ``align_dense_depth``), confidence from the multi-view
     consistency check; without: multi-view stereo (``mvs``: an ``MVSConfig``), its scale checked.
     """
     from glob3r_ns.mvs import MVSConfig, compute_mvs, prior_confidence
@@ -153,7 +156,7 @@ def dense_depth(
     mvs = MVSConfig() if mvs is None else mvs
     args = (images, recon.cameras, recon.camera_of_image, recon.poses, recon.points, recon.tracks)
     if priors:
-        aligned = align_dense_depth(recon, priors, align)
+        aligned = align_dense_depth(recon, priors, align, scale_from)
         if aligned is None:
             return None
         dense = prior_confidence(aligned, *args, mvs)
@@ -162,33 +165,68 @@ def dense_depth(
     return dense
 
 
+def keyframe_scale_sources(predictions) -> dict[int, int]:
+    """frame -> the keyframe whose depth scale it inherits (the paper fits one scale per
+    keyframe): the nearest keyframe of the window the frame's prior depth comes from, when that
+    keyframe's prior comes from the same window (a window's priors share one scale). Priors are
+    taken as ``pipeline`` merges them: a later window's prior of a frame replaces an earlier one.
+
+    predictions: the frontend's ``WindowPrediction`` list, in window order."""
+    source: dict[int, int] = {}
+    for w, pred in enumerate(predictions):
+        for f, fp in pred.priors.items():
+            if fp.depth is not None:
+                source[f] = w
+    out: dict[int, int] = {}
+    for f, w in source.items():
+        keys = [k for k in predictions[w].keyframes if source.get(k) == w]
+        if keys and f not in keys:
+            out[f] = min(keys, key=lambda k: (abs(k - f), k))
+    return out
+
+
 def align_dense_depth(
-    recon: Reconstruction, priors: dict[int, FramePrior], config: DepthAlignConfig = DepthAlignConfig()
+    recon: Reconstruction,
+    priors: dict[int, FramePrior],
+    config: DepthAlignConfig = DepthAlignConfig(),
+    scale_from: dict[int, int] | None = None,
 ) -> DenseDepth | None:
     """Rescaled depth maps for every registered image with a prior depth; None if there are none.
 
     priors: image index -> FramePrior with ``depth`` (H, W) at working resolution.
+    scale_from: frame -> keyframe whose RANSAC scale the frame inherits (the paper: one scale per
+    keyframe, ``keyframe_scale_sources``); a frame whose keyframe got no scale, and every frame
+    not in ``scale_from``, fits its own scale.
     """
     depth_out: dict[int, np.ndarray] = {}
     conf_out: dict[int, np.ndarray] = {}
     skipped: dict[int, str] = {}
     tr = recon.tracks
-    for i, prior in priors.items():
+    scale_from = scale_from or {}
+    scales: dict[int, float] = {}
+    # keyframes (and frames without one) first, so that their scales exist when inherited
+    order = sorted(priors, key=lambda i: (i in scale_from, i))
+    for i in order:
+        prior = priors[i]
         if prior.depth is None or not recon.poses.registered[i]:
             continue
-        obs = tr.image_ids == i
-        if not np.any(obs):
-            skipped[i] = "no sparse point to fit the prior's scale"
-            continue
-        X = recon.points[tr.point_ids[obs]]
-        z = (X @ recon.poses.R[i].T + recon.poses.t[i])[:, 2]
         conf = prior.depth_confidence if prior.depth_confidence is not None else np.ones_like(prior.depth)
         dprior = np.where(conf >= config.min_confidence, prior.depth, 0.0)
-        fit = fit_depth_scale(_sample_bilinear(dprior, tr.uv[obs]), z, config)
-        if fit is None:
-            skipped[i] = f"fewer than {config.min_inliers} sparse points agree with the prior (no scale)"
-            continue
-        depth_out[i] = (dprior * fit.scale).astype(np.float32)
+        scale = scales.get(scale_from[i]) if i in scale_from else None
+        if scale is None:
+            obs = tr.image_ids == i
+            if not np.any(obs):
+                skipped[i] = "no sparse point to fit the prior's scale"
+                continue
+            X = recon.points[tr.point_ids[obs]]
+            z = (X @ recon.poses.R[i].T + recon.poses.t[i])[:, 2]
+            fit = fit_depth_scale(_sample_bilinear(dprior, tr.uv[obs]), z, config)
+            if fit is None:
+                skipped[i] = f"fewer than {config.min_inliers} sparse points agree with the prior (no scale)"
+                continue
+            scale = fit.scale
+        scales[i] = scale
+        depth_out[i] = (dprior * scale).astype(np.float32)
         conf_out[i] = np.where(dprior > 0, conf, 0.0).astype(np.float32)
     if not depth_out:
         return None

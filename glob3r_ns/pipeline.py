@@ -26,7 +26,7 @@ import numpy as np
 
 from glob3r_ns.bundle_adjustment import BAConfig, bundle_adjust
 from glob3r_ns.calibration import focal_is_determined
-from glob3r_ns.depth import DepthAlignConfig, dense_depth
+from glob3r_ns.depth import DepthAlignConfig, dense_depth, keyframe_scale_sources
 from glob3r_ns.frontends import FrontendConfig, make_frontend
 from glob3r_ns.frontends.classical import ClassicalFrontendConfig
 from glob3r_ns.image_io import load_image_set
@@ -538,7 +538,9 @@ def run_pipeline(
     )
     if config.depth:
         with stages.stage("dense depth"):
-            dense = dense_depth(recon, images.images, priors, config.depth_align, config.mvs)
+            dense = dense_depth(
+                recon, images.images, priors, config.depth_align, config.mvs, keyframe_scale_sources(predictions)
+            )
             recon = replace(recon, dense=dense)
     peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # KiB on Linux
     dropped = [images.names[i] for i in range(n) if not recon.poses.registered[i]]
