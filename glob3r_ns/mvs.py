@@ -261,7 +261,9 @@ class _View:
     params: np.ndarray
 
 
-def _make_view(image: np.ndarray, params: np.ndarray, scale: float, device) -> _View:
+def _make_view(image: np.ndarray, params: np.ndarray, scale: float, device, rays: dict | None = None) -> _View:
+    """``rays``: optional cache of ray grids keyed by (camera parameters, grid size), shared by
+    the images of one camera (the undistortion of a grid is the same for all of them)."""
     h, w = image.shape[:2]
     g = _grey(image)
     if scale != 1.0:
@@ -272,7 +274,15 @@ def _make_view(image: np.ndarray, params: np.ndarray, scale: float, device) -> _
     else:
         size = (w, h)
     sc = (size[0] / w, size[1] / h)
-    return _View(torch.from_numpy(g).to(device)[None, None], _pixel_rays(params, size, sc, device), size, sc, params)
+    key = (np.asarray(params, np.float64).tobytes(), size, (w, h))
+    if rays is None or key not in rays:
+        grid = _pixel_rays(params, size, sc, device)
+        if rays is None:
+            return _View(torch.from_numpy(g).to(device)[None, None], grid, size, sc, params)
+        if len(rays) >= 64:  # bounded: per-image cameras would otherwise keep every grid
+            rays.pop(next(iter(rays)))
+        rays[key] = grid
+    return _View(torch.from_numpy(g).to(device)[None, None], rays[key], size, sc, params)
 
 
 def _window_sum(x: torch.Tensor, r: int) -> torch.Tensor:
@@ -313,11 +323,12 @@ def _warp_grid(ref: _View, src: _View, R: np.ndarray, t: np.ndarray, inv: torch.
     fx, fy, cx, cy = (float(p) for p in src.params[:4])
     ws, hs = src.size
     # source pixel u = (fx x + cx) * sx; grid coordinate 2 u / ws - 1 (align_corners=False)
-    gx = x.mul_(2.0 * fx * src.scale[0] / ws).add_(2.0 * cx * src.scale[0] / ws - 1.0)
-    gy = y.mul_(2.0 * fy * src.scale[1] / hs).add_(2.0 * cy * src.scale[1] / hs - 1.0)
+    grid = torch.empty(x.shape + (2,), dtype=x.dtype, device=x.device)  # written in place: no stack
+    gx = torch.add(x.mul_(2.0 * fx * src.scale[0] / ws), 2.0 * cx * src.scale[0] / ws - 1.0, out=grid[..., 0])
+    gy = torch.add(y.mul_(2.0 * fy * src.scale[1] / hs), 2.0 * cy * src.scale[1] / hs - 1.0, out=grid[..., 1])
     lim_x, lim_y = 1.0 - 1.0 / ws, 1.0 - 1.0 / hs  # pixel centres 0.5 .. w - 0.5
     valid = front & (gx.abs() <= lim_x + 1e-6) & (gy.abs() <= lim_y + 1e-6)
-    return torch.stack([gx, gy], -1), valid
+    return grid, valid
 
 
 def cost_volume(
@@ -426,6 +437,13 @@ def _aggregate(costs: torch.Tensor, top_k: int) -> torch.Tensor:
     k = min(top_k, costs.shape[0])
     if k == costs.shape[0]:
         return costs.mean(0)
+    if k == 2:  # running best and second best: three elementwise ops per source, no copy
+        first = torch.maximum(costs[0], costs[1])
+        second = torch.minimum(costs[0], costs[1])
+        for c in costs[2:]:
+            second = torch.maximum(second, torch.minimum(first, c))
+            first = torch.maximum(first, c)
+        return (first + second).mul_(0.5)
     work = costs.clone()
     total = torch.zeros_like(costs[0])
     for _ in range(k):  # k passes of a max over the few sources (topk is slow on the CPU)
@@ -607,13 +625,14 @@ def compute_mvs(
     sources = select_sources(poses, points, tracks, config.num_sources, config.min_angle_deg)
     cache: OrderedDict[tuple[int, float], _View] = OrderedDict()
     capacity = 6 * (config.num_sources + 1)  # recent images and levels (bounded memory)
+    ray_grids: dict = {}  # per camera and level: shared by every image of the camera
 
     def views(j: int, scale: float) -> _View:  # an image at a level, prepared once while recent
         key = (j, scale)
         if key in cache:
             cache.move_to_end(key)
         else:
-            cache[key] = _make_view(images[j], params[j], scale, dev)
+            cache[key] = _make_view(images[j], params[j], scale, dev, ray_grids)
             if len(cache) > capacity:
                 cache.popitem(last=False)
         return cache[key]
