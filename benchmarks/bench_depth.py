@@ -1,6 +1,6 @@
 """Dense depth (multi-view stereo after BA): accuracy, consistency with held-out points, time.
 
-    .venv/bin/python benchmarks/bench_depth.py [--sets herzjesu fountain ...] [--size 512] [--threads 1]
+    .venv/bin/python benchmarks/bench_depth.py [--sets herzjesu fountain ...] [--size 512] [--threads 2]
 
 1. Synthetic scene (exact depth): our pipeline on the rendered images, then MVS. Depth is compared
    with the exact depth after the similarity (Umeyama on camera centres) that maps our world to
@@ -12,9 +12,14 @@
    held out of the depth stage (no view selection, depth range or scale check uses it); printed:
    median relative error of the confident depth at the held-out observations against their BA
    depth, and the share of held-out observations that got a confident depth.
+   On the sets with calibrated cameras (dtu: robot arm; the Strecha sets) also: the confident depth
+   at every track observation against the surface triangulated from our tracks with the
+   calibrated cameras (``gt_surface``), our depth scaled by the similarity between the two worlds.
 3. Time: the sparse reconstruction and the dense depth of each set (dense time includes the
    consistency check), and seconds per frame; the target is herzjesu (25 images at 512 px):
-   dense no longer than sparse. Both run in this process with the same torch thread count.
+   dense no longer than sparse. Both run in this process with the same torch and OpenCV thread
+   count (2 by default, as ``bench_reconstruct.py``; bundle adjustment uses its own
+   ``BAConfig.num_threads``, 1, in both settings).
 """
 
 from __future__ import annotations
@@ -38,6 +43,9 @@ SETS = {
     "kitti": "kitti_short_straight/images",
     "rpy": "tum_fr1_rpy/images",
 }
+
+
+CALIBRATED = {"dtu", "herzjesu", "fountain", "entry"}  # ground truth from calibration (data README)
 
 
 def _stats(pred: np.ndarray, gt: np.ndarray) -> tuple[float, float]:
@@ -84,6 +92,75 @@ def synthetic(size: int) -> None:
     print(f"  frames without depth: {sorted(rec.dense.skipped)}")
 
 
+def triangulate_gt(res, gt) -> tuple[np.ndarray, np.ndarray]:
+    """Our tracks triangulated with the calibrated cameras ``gt`` (``GroundTruth``, zero
+    distortion, OpenCV pixel convention): linear (DLT) multi-view triangulation of every track
+    seen in >= 3 images, kept when its largest reprojection error in the calibrated cameras is
+    under 1 px and it lies in front of all of them. Returns ((P, 3) GT-world points, (P,) bool
+    kept), index-aligned with ``res.reconstruction.points``."""
+    rec, tr = res.reconstruction, res.reconstruction.tracks
+    row = gt.index()
+    gt_of = np.array([row.get(Path(n).name, -1) for n in rec.names])
+    P = np.zeros((len(rec.names), 3, 4))
+    for i, k in enumerate(gt_of):
+        if k >= 0:
+            fx, fy, cx, cy = gt.cameras.params[k, :4]
+            P[i] = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]]) @ np.c_[gt.poses.R[k], gt.poses.t[k]]
+    # our uv: working-resolution pixels, centres at +0.5 -> original pixels, centres at 0
+    uv = tr.uv / res.images.scales[tr.image_ids][:, None] - 0.5
+    X = np.zeros((tr.num_points, 3))
+    kept = np.zeros(tr.num_points, bool)
+    order = np.argsort(tr.point_ids, kind="stable")
+    starts = np.searchsorted(tr.point_ids[order], np.arange(tr.num_points + 1))
+    for p in range(tr.num_points):
+        obs = order[starts[p] : starts[p + 1]]
+        obs = obs[gt_of[tr.image_ids[obs]] >= 0]
+        if obs.size < 3:
+            continue
+        Pm, u = P[tr.image_ids[obs]], uv[obs]
+        A = np.concatenate([u[:, :1] * Pm[:, 2] - Pm[:, 0], u[:, 1:] * Pm[:, 2] - Pm[:, 1]])
+        Xh = np.linalg.svd(A)[2][-1]
+        if abs(Xh[3]) < 1e-12:
+            continue
+        Xp = Xh[:3] / Xh[3]
+        proj = Pm @ np.r_[Xp, 1.0]
+        if np.any(proj[:, 2] <= 0):
+            continue
+        err = np.linalg.norm(proj[:, :2] / proj[:, 2:] - u, axis=1)
+        X[p], kept[p] = Xp, bool(err.max() < 1.0)
+    return X, kept
+
+
+def gt_surface(res, dense, gt) -> str:
+    """Our dense depth against the surface triangulated with the calibrated cameras, at every
+    observation of a kept track: our depth times the scale of the similarity (Umeyama on camera
+    centres) from our world to the calibrated one, against the calibrated camera's z-depth of the
+    calibrated triangulation."""
+    from glob3r_ns.depth import _sample_nearest
+    from glob3r_ns.geometry import umeyama
+
+    rec, tr = res.reconstruction, res.reconstruction.tracks
+    row = gt.index()
+    gt_of = np.array([row.get(Path(n).name, -1) for n in rec.names])
+    both = np.flatnonzero(rec.poses.registered & (gt_of >= 0))
+    s, _, _ = umeyama(rec.poses.centers[both], gt.poses.centers[gt_of[both]])
+    X, kept = triangulate_gt(res, gt)
+    rel, n_obs = [], 0
+    for i, d in dense.depth.items():
+        if gt_of[i] < 0:
+            continue
+        obs = np.flatnonzero((tr.image_ids == i) & kept[tr.point_ids])
+        n_obs += obs.size
+        z_gt = (X[tr.point_ids[obs]] @ gt.poses.R[gt_of[i]].T + gt.poses.t[gt_of[i]])[:, 2]
+        dz = s * _sample_nearest(d, tr.uv[obs])
+        ok = dz > 0
+        rel.append(np.abs(dz[ok] - z_gt[ok]) / z_gt[ok])
+    rel = np.concatenate(rel) if rel else np.zeros(0)
+    return (f"against the calibrated cameras' triangulation ({int(kept.sum())} tracks): median rel error "
+            f"{100 * np.median(rel):.2f} % (within 5 %: {100 * np.mean(rel < 0.05):.1f} %), confident at "
+            f"{100 * rel.size / max(n_obs, 1):.1f} % of {n_obs} obs")
+
+
 def real(name: str, folder: str, size: int) -> None:
     from glob3r_ns.depth import _sample_nearest, sparse_depths
     from glob3r_ns.mvs import MVSConfig, compute_mvs
@@ -118,17 +195,27 @@ def real(name: str, folder: str, size: int) -> None:
           f"{100 * rel.size / max(n_obs, 1):.1f} % of {n_obs} held-out obs; sparse {t_sparse:.1f} s, dense "
           f"{t_dense:.1f} s ({t_dense / max(n, 1):.2f} s/frame, ratio dense/sparse {t_dense / t_sparse:.2f}); "
           f"no depth: {len(dense.skipped)}", flush=True)
+    gt_file = DATA / folder.split("/")[0] / "transforms.json"
+    if name in CALIBRATED and gt_file.is_file():  # calibrated cameras, not SfM
+        from glob3r_ns.evaluation.ground_truth import load_transforms_json
+
+        print(f"{'':9s} {gt_surface(res, dense, load_transforms_json(gt_file))}", flush=True)
 
 
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--sets", nargs="*", default=list(SETS))
     ap.add_argument("--size", type=int, default=512)
-    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--threads", type=int, default=2, help="torch and OpenCV threads, sparse and dense alike")
     ap.add_argument("--no-synthetic", action="store_true")
     args = ap.parse_args()
+    import cv2
+
+    # The sparse stage runs OpenCV (SIFT, matching) besides torch: without this, OpenCV used every
+    # core in the sparse stage while torch was held to --threads in the dense one.
+    cv2.setNumThreads(args.threads)
     torch.set_num_threads(args.threads)
-    print(f"torch threads {args.threads}, device cpu")
+    print(f"torch threads {torch.get_num_threads()}, OpenCV threads {cv2.getNumThreads()}, device cpu")
     if not args.no_synthetic:
         synthetic(320)
     for name in args.sets:

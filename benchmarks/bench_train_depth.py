@@ -1,0 +1,200 @@
+"""Does our dense depth help training? Depth-supervised vs plain, sparse views (issue 12).
+
+    .venv/bin/python benchmarks/bench_train_depth.py --data OUT1 OUT2 ... [--seeds 0 1]
+        [--nerf-iters 600] [--splat-steps 300] [--downscale 4] [--methods nerfacto splatfacto]
+
+Each OUT is what ``ns-process-data glob3r --data IMAGES --output-dir OUT`` writes with dense
+depth on (our poses, our depth). Protocol (as ``bench_splat.py``): frames sorted by name, test
+views ``[4::8]``, 8 training views spread over the others, images at 1/``downscale``; CPU, tiny
+settings; both sides of a pair use the same seed, the same iterations and the same settings:
+
+- nerfacto: ``glob3r-depth-nerfacto`` (nerfstudio's depth-nerfacto: DS-NeRF ray-termination
+  loss on our depth) vs ``glob3r-nerfacto``, both with the small model of ``PsnrConfig.tiny``.
+- splatfacto: ``glob3r-splatfacto`` as shipped (seeded from ``dense_pc.ply``, confidence-weighted
+  depth loss) vs plain splatfacto on the same data (seeded from ``sparse_pc.ply``, no depth loss);
+  ``--separate-effects`` adds a third run (dense seeds, no depth loss) that separates the two.
+
+Printed per set and seed: mean test-view PSNR of each side and the difference; then the mean
+difference per set over seeds, the mean over sets and the worst set. Timings are not reported
+(the shared machine is loaded; this measures quality only).
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+
+def nerfacto_config(split_json: Path, depth: bool, iters: int, seed: int, downscale: int):
+    """glob3r-(depth-)nerfacto with PsnrConfig.tiny's model sizes, one-process data manager,
+    camera optimiser off."""
+    from nerfstudio.data.datamanagers.base_datamanager import VanillaDataManagerConfig
+
+    from glob3r_ns.configs.method_configs import glob3r_depth_nerfacto, glob3r_nerfacto
+    from glob3r_ns.evaluation.psnr import PsnrConfig
+
+    tiny = PsnrConfig.tiny(iters)
+    cfg = copy.deepcopy((glob3r_depth_nerfacto if depth else glob3r_nerfacto).config)
+    dm = cfg.pipeline.datamanager
+    target = dm._target if type(dm) is VanillaDataManagerConfig else VanillaDataManagerConfig()._target
+    parser = dm.dataparser
+    parser.data = split_json
+    parser.downscale_factor = downscale
+    parser.load_3D_points = False
+    cfg.pipeline.datamanager = VanillaDataManagerConfig(
+        _target=target,
+        dataparser=parser,
+        data=split_json,
+        train_num_rays_per_batch=tiny.num_rays_per_batch,
+        eval_num_rays_per_batch=tiny.num_rays_per_batch,
+    )
+    m = cfg.pipeline.model
+    m.camera_optimizer.mode = "off"
+    m.implementation = "torch"
+    m.eval_num_rays_per_chunk = tiny.eval_num_rays_per_chunk
+    m.num_levels, m.log2_hashmap_size, m.max_res = tiny.num_levels, tiny.log2_hashmap_size, tiny.max_res
+    m.hidden_dim = m.hidden_dim_color = tiny.hidden_dim
+    m.num_proposal_samples_per_ray = tuple(tiny.num_proposal_samples_per_ray)
+    m.num_nerf_samples_per_ray = tiny.num_nerf_samples_per_ray
+    m.proposal_net_args_list = [
+        {**a, "log2_hashmap_size": tiny.proposal_log2_hashmap_size} for a in m.proposal_net_args_list
+    ]
+    cfg.data = split_json
+    cfg.max_num_iterations = iters
+    cfg.mixed_precision = False
+    cfg.machine.device_type = "cpu"
+    cfg.machine.seed = seed
+    return cfg
+
+
+def eval_psnr(pipeline) -> float:
+    """Mean PSNR over the pipeline's eval (test) images, rendered whole, as ns-eval scores."""
+    import torch
+
+    from glob3r_ns.evaluation.nerfacto import quiet_nerfstudio
+
+    dm, model = pipeline.datamanager, pipeline.model
+    out = []
+    model.eval()
+    with quiet_nerfstudio(), torch.no_grad():
+        for camera, batch in dm.fixed_indices_eval_dataloader:
+            outputs = model.get_outputs_for_camera(camera)
+            metrics, _ = model.get_image_metrics_and_images(outputs, batch)
+            out.append(float(metrics["psnr"]))
+    model.train()
+    return float(np.mean(out))
+
+
+def run_nerfacto(split_json: Path, args, seed: int) -> tuple[float, float]:
+    from glob3r_ns.evaluation.splat import train_splatfacto  # nerfstudio's step in a plain loop
+
+    psnr = []
+    for depth in (True, False):
+        cfg = nerfacto_config(split_json, depth, args.nerf_iters, seed, args.downscale)
+        if depth:
+            cfg.pipeline.model.depth_loss_mult = args.nerf_depth_mult
+        run = train_splatfacto(cfg)
+        psnr.append(eval_psnr(run.pipeline))
+    return psnr[0], psnr[1]
+
+
+def run_splatfacto(split_json: Path, args, seed: int) -> tuple[float, float, float]:
+    """(as shipped: dense seeds + depth loss, plain: sparse seeds no depth loss, dense seeds no
+    depth loss) test-view PSNR."""
+    from glob3r_ns.evaluation.splat import splatfacto_config, test_view_psnr, train_splatfacto
+
+    psnr = []
+    runs = [(args.splat_depth_mult, "dense"), (0.0, "sparse")] + ([(0.0, "dense")] if args.separate_effects else [])
+    for mult, init in runs:
+        cfg = splatfacto_config(split_json, depth_loss_mult=mult, steps=args.splat_steps,
+                                max_init_points=args.max_points, seed=seed)
+        cfg.pipeline.datamanager.dataparser.downscale_factor = args.downscale
+        cfg.pipeline.datamanager.dataparser.init_points = init
+        run = train_splatfacto(cfg)
+        psnr.append(float(np.mean(test_view_psnr(run.pipeline))))
+    return psnr[0], psnr[1], (psnr[2] if len(psnr) > 2 else float("nan"))
+
+
+def main() -> None:
+    from bench_splat import prepare
+
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--data", type=Path, nargs="+", help="ns-process-data glob3r outputs with depth")
+    parser.add_argument("--methods", nargs="+", default=["nerfacto", "splatfacto"])
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0])
+    parser.add_argument("--nerf-iters", type=int, default=600)
+    parser.add_argument("--splat-steps", type=int, default=300)
+    parser.add_argument("--downscale", type=int, default=4, help="train on OUT/images_N")
+    parser.add_argument("--num-train", type=int, default=8)
+    parser.add_argument("--nerf-depth-mult", type=float, default=None,
+                        help="depth-nerfacto's depth_loss_mult (default: the method's)")
+    parser.add_argument("--splat-depth-mult", type=float, default=None,
+                        help="glob3r-splatfacto's depth_loss_mult (default: the method's)")
+    parser.add_argument("--max-points", type=int, default=3000, help="seed points kept (both sides)")
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--separate-effects", action="store_true",
+                        help="splatfacto: also train dense seeds without the depth loss (seeding vs loss)")
+    args = parser.parse_args()
+    import os
+
+    import torch
+
+    if os.environ.get("BENCH_TRACE"):  # where a slow run spends its time
+        import faulthandler
+
+        faulthandler.dump_traceback_later(float(os.environ["BENCH_TRACE"]), repeat=True)
+
+    torch.set_num_threads(args.threads)
+    if args.nerf_depth_mult is None:
+        from glob3r_ns.configs.method_configs import glob3r_depth_nerfacto
+
+        args.nerf_depth_mult = glob3r_depth_nerfacto.config.pipeline.model.depth_loss_mult
+    if args.splat_depth_mult is None:
+        from glob3r_ns.configs.splatfacto import Glob3rSplatfactoModelConfig
+
+        args.splat_depth_mult = Glob3rSplatfactoModelConfig().depth_loss_mult
+    rows: dict[str, dict[str, list]] = {}
+    with tempfile.TemporaryDirectory(prefix="bench_train_depth_") as tmp:
+        for out in args.data:
+            split_json, source = prepare(out, Path(tmp) / f"work_{out.name}", args.downscale, args.num_train, False)
+            res = rows.setdefault(out.name, {"nerfacto": [], "splatfacto": []})
+            for seed in args.seeds:
+                if "nerfacto" in args.methods:
+                    t0 = time.perf_counter()
+                    a, b = run_nerfacto(split_json, args, seed)
+                    res["nerfacto"].append((a, b))
+                    print(f"{out.name:28s} seed {seed} nerfacto: depth {a:6.2f}  plain {b:6.2f}  diff {a - b:+.2f} dB "
+                          f"({time.perf_counter() - t0:.0f} s)", flush=True)
+                if "splatfacto" in args.methods:
+                    t0 = time.perf_counter()
+                    a, b, c = run_splatfacto(split_json, args, seed)
+                    res["splatfacto"].append((a, b, c))
+                    print(f"{out.name:28s} seed {seed} splatfacto: depth {a:6.2f}  plain {b:6.2f}  diff {a - b:+.2f} dB "
+                          f"(dense seeds, no depth loss {c:6.2f}: depth loss alone {a - c:+.2f} dB) "
+                          f"({time.perf_counter() - t0:.0f} s)", flush=True)
+    print(f"\n{args.num_train} train views, test [4::8], 1/{args.downscale} images, CPU, seeds {args.seeds}; "
+          f"nerfacto {args.nerf_iters} it (depth_loss_mult {args.nerf_depth_mult}), "
+          f"splatfacto {args.splat_steps} steps (depth_loss_mult {args.splat_depth_mult})")
+    for method in args.methods:
+        diffs = []
+        print(f"{method}: {'set':28s} {'depth':>7s} {'plain':>7s} {'diff':>7s}")
+        for name, res in rows.items():
+            r = np.array(res[method])
+            d = float(np.mean(r[:, 0] - r[:, 1]))
+            diffs.append(d)
+            print(f"{'':11s}{name:28s} {r[:, 0].mean():7.2f} {r[:, 1].mean():7.2f} {d:+7.2f}")
+        if diffs:
+            print(f"{method}: mean difference (depth - plain) {np.mean(diffs):+.2f} dB; worst set {min(diffs):+.2f} dB")
+
+
+if __name__ == "__main__":
+    main()
