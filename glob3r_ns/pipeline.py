@@ -26,7 +26,7 @@ import numpy as np
 
 from glob3r_ns.bundle_adjustment import BAConfig, bundle_adjust
 from glob3r_ns.calibration import focal_is_determined
-from glob3r_ns.depth import DepthAlignConfig, dense_depth
+from glob3r_ns.depth import DepthAlignConfig, dense_depth, keyframe_scale_sources
 from glob3r_ns.executor import Executor, make_executor
 from glob3r_ns.frontends import FrontendConfig, make_frontend
 from glob3r_ns.frontends.classical import ClassicalFrontendConfig
@@ -573,7 +573,15 @@ def _run_pipeline(images: ImageSet, config: PipelineConfig, progress, executor: 
     if config.depth:
         with stages.stage("dense depth", total=int(recon.poses.registered.sum())) as advance:
             dense = dense_depth(
-                recon, images.images, priors, config.depth_align, config.mvs, executor, advance, images.names
+                recon,
+                images.images,
+                priors,
+                config.depth_align,
+                config.mvs,
+                keyframe_scale_sources(predictions),
+                executor,
+                advance,
+                images.names,
             )
             recon = replace(recon, dense=dense)
     peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # KiB on Linux
