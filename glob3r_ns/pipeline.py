@@ -60,7 +60,7 @@ from glob3r_ns.types import (
     WindowPlan,
     WindowPrediction,
 )
-from glob3r_ns.view_graph import build_view_graph, initial_rotations
+from glob3r_ns.view_graph import agreeing_groups, build_view_graph, initial_rotations
 from glob3r_ns.window_cache import WindowCache
 from glob3r_ns.windows import plan_loop_windows, plan_order, plan_windows
 
@@ -162,7 +162,8 @@ class PipelineResult:
     diagnostics: dict[str, float] = field(default_factory=dict)
     """Signs of a bad model: ``rotation_outlier_fraction`` (view-graph edges that rotation
     averaging rejects), ``observation_outlier_fraction`` (track observations that global
-    positioning rejects)."""
+    positioning rejects), ``unconfirmed_view_fraction`` (registered views outside the largest group
+    that the pairs agreeing with the final rotations connect, ``view_graph.agreeing_groups``)."""
 
     @property
     def mean_reprojection_error(self) -> float:
@@ -542,7 +543,12 @@ def run_pipeline(
             recon = replace(recon, dense=dense)
     peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # KiB on Linux
     dropped = [images.names[i] for i in range(n) if not recon.poses.registered[i]]
-    diagnostics, model_warnings = _model_checks(rot.outlier, pos.inlier_observations)
+    groups = agreeing_groups(
+        matches, recon.poses.R, recon.poses.registered, config.rotation_averaging.outlier_threshold_deg
+    )
+    diagnostics, model_warnings = _model_checks(
+        rot.outlier, pos.inlier_observations, [g.shape[0] for g in groups]
+    )
     return PipelineResult(
         recon,
         images,
@@ -557,14 +563,31 @@ def run_pipeline(
 
 
 def _model_checks(
-    rotation_outliers: np.ndarray, observation_inliers: np.ndarray
+    rotation_outliers: np.ndarray, observation_inliers: np.ndarray, group_sizes: list[int] | None = None
 ) -> tuple[dict[str, float], tuple[str, ...]]:
     """Diagnostics and warnings of a finished model: a view graph whose relative rotations
-    disagree with the averaged ones (wrong pairs placed some views), or tracks that global
-    positioning cannot fit (wrong poses), mean the model is likely wrong somewhere."""
+    disagree with the averaged ones (wrong pairs placed some views), tracks that global
+    positioning cannot fit (wrong poses), or registered views that no pair agreeing with the final
+    rotations ties to the others (``view_graph.agreeing_groups``; group_sizes: their sizes,
+    largest first; a group of at least two views outside the largest) mean the model is likely
+    wrong somewhere."""
     rot_out = float(np.mean(rotation_outliers)) if rotation_outliers.size else 0.0
     obs_out = 1.0 - float(np.mean(observation_inliers)) if observation_inliers.size else 0.0
+    sizes = list(group_sizes or [])
+    outside_frac = sum(sizes[1:]) / sum(sizes) if sizes else 0.0
+    # a view alone outside the largest group has only poor pairs (its pose rests on its tracks:
+    # on kitti_short_straight two such views are within 1 deg of the truth); a group of views that
+    # agree among themselves and with none of the others is what wrong joining pairs produce
+    hung = [k for k in sizes[1:] if k >= 2]
     warnings = []
+    if hung:
+        warnings.append(
+            f"{sum(hung)} of {sum(sizes)} registered views form {len(hung)} group(s) of "
+            f"{', '.join(map(str, hung))} views that agree among themselves and with no image pair "
+            f"joining them to the largest group ({sizes[0]} views): they are likely placed wrongly "
+            "(repeated or symmetric structure?); matching more pairs (--pipeline.window-mode "
+            "exhaustive) may help"
+        )
     if rot_out > 0.25:
         warnings.append(
             f"{100 * rot_out:.0f} % of the verified image pairs disagree with the averaged camera "
@@ -577,7 +600,12 @@ def _model_checks(
         )
     for w in warnings:
         logger.warning(w)
-    return {"rotation_outlier_fraction": rot_out, "observation_outlier_fraction": obs_out}, tuple(warnings)
+    diagnostics = {
+        "rotation_outlier_fraction": rot_out,
+        "observation_outlier_fraction": obs_out,
+        "unconfirmed_view_fraction": outside_frac,
+    }
+    return diagnostics, tuple(warnings)
 
 
 def load_images(image_dir: Path, config: PipelineConfig) -> ImageSet:

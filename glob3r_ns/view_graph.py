@@ -29,6 +29,7 @@ from glob3r_ns.types import PairMatches, Tracks, ViewGraph, ViewGraphEdge
 logger = logging.getLogger(__name__)
 
 __all__ = [
+    "agreeing_groups",
     "build_view_graph",
     "closure_check",
     "initial_rotations",
@@ -95,6 +96,39 @@ def _angle_deg(R: np.ndarray) -> np.ndarray:
     """Rotation angles in degrees of (..., 3, 3) rotation matrices (from the trace)."""
     c = (np.trace(R, axis1=-2, axis2=-1) - 1.0) / 2.0
     return np.degrees(np.arccos(np.clip(c, -1.0, 1.0)))
+
+
+def agreeing_groups(
+    matches: list[PairMatches], rotations: np.ndarray, registered: np.ndarray, max_error_deg: float
+) -> list[np.ndarray]:
+    """The registered images grouped by the verified pairs that agree with a model's rotations.
+
+    matches: verified pairs (``R_ji`` cam_j_from_cam_i); rotations: (N, 3, 3) cam_from_world of
+    the model; registered: (N,) bool. A pair agrees when ``R_ji`` is within ``max_error_deg`` of
+    the model's relative rotation ``R_j R_i^T``. Returns the connected components of the
+    registered images under the agreeing pairs, largest first, as arrays of image indices.
+
+    Why: in a correct model every part of the capture is tied to the rest by pairs that the model
+    reproduces. A group of views hung on wrong pairs (a symmetric object matched the wrong way
+    round) is placed by them, and bundle adjustment then moves it away from every pair joining it
+    to the others, so the model's agreeing pairs no longer connect it (measured on
+    ``nerf_synthetic_lego`` in sequential mode: groups of 13, 11, 4, 4 and single views, placed
+    33, 129 and 146 deg apart). A single view outside the largest group can also mean only that
+    its pairs are poor (on ``kitti_short_straight`` two such views are within 1 deg of the truth).
+    """
+    registered = np.asarray(registered, bool)
+    n = registered.shape[0]
+    ii, jj = [], []
+    for m in matches:
+        if not (registered[m.i] and registered[m.j]):
+            continue
+        if _angle_deg(m.R_ji.T @ (rotations[m.j] @ rotations[m.i].T)) <= max_error_deg:
+            ii.append(m.i)
+            jj.append(m.j)
+    A = sp.coo_matrix((np.ones(len(ii)), (ii, jj)), shape=(n, n))
+    _, label = connected_components(A, directed=False)
+    groups = [np.flatnonzero(registered & (label == c)) for c in np.unique(label[registered])]
+    return sorted(groups, key=lambda g: (-g.shape[0], int(g[0])))
 
 
 def rotation_cycle_filter(

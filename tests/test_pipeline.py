@@ -48,6 +48,7 @@ def test_synthetic_end_to_end_matches_truth(orbit, tmp_path):
     assert result.warnings == []
     assert result.diagnostics["rotation_outlier_fraction"] < 0.1, result.diagnostics
     assert result.diagnostics["observation_outlier_fraction"] < 0.1, result.diagnostics
+    assert result.diagnostics["unconfirmed_view_fraction"] == 0.0, result.diagnostics
     assert (out / "transforms.json").is_file() and (out / "sparse_pc.ply").is_file()
     assert (out / "sparse" / "0" / "images.bin").is_file()
     assert set(result.timings) >= {
@@ -112,6 +113,15 @@ def test_model_checks_warn_on_a_model_that_looks_wrong():
     assert len(bad_rotations[1]) == 1 and "40 % of the verified image pairs" in bad_rotations[1][0]
     bad_tracks = _model_checks(np.zeros(4, bool), np.arange(100) < 30)
     assert len(bad_tracks[1]) == 1 and "70 % of the track observations" in bad_tracks[1][0]
+    one_group = _model_checks(np.zeros(4, bool), np.ones(100, bool), [40])
+    assert one_group[1] == () and one_group[0]["unconfirmed_view_fraction"] == 0.0
+    # nerf_synthetic_lego in sequential mode: a model whose agreeing pairs split it
+    split = _model_checks(np.zeros(4, bool), np.ones(100, bool), [13, 11, 4, 4, 1, 1, 1, 1])
+    assert len(split[1]) == 1 and "19 of 36 registered views form 3 group(s)" in split[1][0]
+    assert split[0]["unconfirmed_view_fraction"] == pytest.approx(23 / 36)
+    # kitti_short_straight: two single views with poor pairs only, placed right by their tracks
+    singles = _model_checks(np.zeros(4, bool), np.ones(100, bool), [49, 1, 1])
+    assert singles[1] == () and singles[0]["unconfirmed_view_fraction"] == pytest.approx(2 / 51)
 
 
 @pytest.mark.parametrize("mode", ["auto", "exhaustive"])

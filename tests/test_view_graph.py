@@ -12,6 +12,7 @@ from scipy.sparse.csgraph import minimum_spanning_tree
 from glob3r_ns.geometry import relative_pose, so3_exp
 from glob3r_ns.types import PairMatches, Tracks, ViewGraph, ViewGraphEdge
 from glob3r_ns.view_graph import (
+    agreeing_groups,
     build_view_graph,
     closure_check,
     initial_rotations,
@@ -338,3 +339,34 @@ def test_a_look_alike_pair_on_triangles_is_rejected_by_the_cycle_filter():
     rotations = {k: v for k, v in rotations.items() if k != (11, 12)}
     rotations[(5, 7)] = _orbit([70 + 180])[0] @ R[5].T
     assert rotation_cycle_filter(rotations, 10.0) == {(5, 7)}
+
+
+def test_agreeing_groups_split_a_model_that_hangs_a_group_on_a_wrong_pair():
+    """A correct model (pair rotations 1 deg noisy) is one group. When views 5-7 are placed wrongly
+    by a wrong joining pair (40 deg off), bundle adjustment settles between it and the correct
+    pairs (here 30 deg off): neither agrees with the model any more, and it splits in two groups."""
+    n = 8
+    R, t = _poses(n, seed=4)
+    rng = np.random.default_rng(1)
+    pairs = [(i, j) for i in range(n) for j in range(i + 1, n) if j - i <= 2]
+    noisy = []
+    for i, j in pairs:
+        m = _match(i, j, R, t)
+        noisy.append(replace(m, R_ji=so3_exp(rng.normal(size=3) * np.radians(1.0) / np.sqrt(3)) @ m.R_ji))
+    registered = np.ones(n, bool)
+    groups = agreeing_groups(noisy, R, registered, max_error_deg=5.0)
+    assert [g.tolist() for g in groups] == [list(range(n))]
+    def turned(deg: float) -> np.ndarray:  # views 5-7 turned as a group about one axis
+        out = R.copy()
+        out[5:] = R[5:] @ so3_exp(np.array([0.0, np.radians(deg), 0.0])).T
+        return out
+
+    wrong = _match(4, 5, turned(40.0), t)  # the wrong pair that placed them
+    R_bad = turned(30.0)
+    assert agreeing_groups([wrong], turned(40.0), registered, 5.0)[0].tolist() == [4, 5]
+    groups = agreeing_groups(noisy + [wrong], R_bad, registered, max_error_deg=5.0)
+    assert [g.tolist() for g in groups] == [[0, 1, 2, 3, 4], [5, 6, 7]]
+    # unregistered images belong to no group
+    registered[7] = False
+    groups = agreeing_groups(noisy + [wrong], R_bad, registered, max_error_deg=5.0)
+    assert [g.tolist() for g in groups] == [[0, 1, 2, 3, 4], [5, 6]]
