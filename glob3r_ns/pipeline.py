@@ -163,7 +163,7 @@ class PipelineResult:
     """Signs of a bad model: ``rotation_outlier_fraction`` (view-graph edges that rotation
     averaging rejects), ``observation_outlier_fraction`` (track observations that global
     positioning rejects), ``unconfirmed_view_fraction`` (registered views outside the largest group
-    that the pairs agreeing with the final rotations connect, ``view_graph.agreeing_groups``)."""
+    that the pairs agreeing with the final model connect, ``view_graph.agreeing_groups``)."""
 
     @property
     def mean_reprojection_error(self) -> float:
@@ -543,9 +543,10 @@ def run_pipeline(
             recon = replace(recon, dense=dense)
     peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # KiB on Linux
     dropped = [images.names[i] for i in range(n) if not recon.poses.registered[i]]
-    groups = agreeing_groups(
-        matches, recon.poses.R, recon.poses.registered, config.rotation_averaging.outlier_threshold_deg
-    )
+    # a pair agrees with the model when its correspondences are within the error the
+    # refinement's last round accepts
+    agree_px = config.refinement.max_error_px[-1] if config.refinement.max_error_px else 2.0
+    groups = agreeing_groups(matches, recon.poses, recon.cameras, images.camera_of_image, agree_px)
     diagnostics, model_warnings = _model_checks(
         rot.outlier, pos.inlier_observations, [g.shape[0] for g in groups]
     )
@@ -568,16 +569,16 @@ def _model_checks(
     """Diagnostics and warnings of a finished model: a view graph whose relative rotations
     disagree with the averaged ones (wrong pairs placed some views), tracks that global
     positioning cannot fit (wrong poses), or registered views that no pair agreeing with the final
-    rotations ties to the others (``view_graph.agreeing_groups``; group_sizes: their sizes,
+    model ties to the others (``view_graph.agreeing_groups``; group_sizes: their sizes,
     largest first; a group of at least two views outside the largest) mean the model is likely
     wrong somewhere."""
     rot_out = float(np.mean(rotation_outliers)) if rotation_outliers.size else 0.0
     obs_out = 1.0 - float(np.mean(observation_inliers)) if observation_inliers.size else 0.0
     sizes = list(group_sizes or [])
     outside_frac = sum(sizes[1:]) / sum(sizes) if sizes else 0.0
-    # a view alone outside the largest group has only poor pairs (its pose rests on its tracks:
-    # on kitti_short_straight two such views are within 1 deg of the truth); a group of views that
-    # agree among themselves and with none of the others is what wrong joining pairs produce
+    # a view alone outside the largest group may only have poor pairs (its pose rests on its
+    # tracks); a group of views that agree among themselves and with none of the others is what
+    # wrong joining pairs produce
     hung = [k for k in sizes[1:] if k >= 2]
     warnings = []
     if hung:

@@ -24,7 +24,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 
-from glob3r_ns.types import PairMatches, Tracks, ViewGraph, ViewGraphEdge
+from glob3r_ns.types import Cameras, PairMatches, Poses, Tracks, ViewGraph, ViewGraphEdge
 
 logger = logging.getLogger(__name__)
 
@@ -32,6 +32,7 @@ __all__ = [
     "agreeing_groups",
     "build_view_graph",
     "closure_check",
+    "epipolar_error_px",
     "initial_rotations",
     "maximum_spanning_tree",
     "rotation_cycle_filter",
@@ -98,31 +99,60 @@ def _angle_deg(R: np.ndarray) -> np.ndarray:
     return np.degrees(np.arccos(np.clip(c, -1.0, 1.0)))
 
 
+def epipolar_error_px(m: PairMatches, poses: Poses, cameras: Cameras, camera_of_image: np.ndarray) -> np.ndarray:
+    """(M,) Sampson distance in pixels of each correspondence of ``m`` to the epipolar geometry
+    of a model: ``E = [t]x R`` from the model's relative pose of images ``m.i``, ``m.j`` (poses
+    cam_from_world), rays undistorted with the model's cameras, scaled by the focal of ``m.i``.
+    A near-zero baseline (pure rotation) makes every correspondence that the relative rotation
+    maps right agree, whatever the direction of ``t``."""
+    from glob3r_ns.geometry import pixels_to_rays, skew
+
+    R_i, R_j = poses.R[m.i], poses.R[m.j]
+    R = R_j @ R_i.T
+    t = poses.t[m.j] - R @ poses.t[m.i]
+    E = skew(t / max(float(np.linalg.norm(t)), 1e-12)) @ R
+    p_i = cameras.params[int(camera_of_image[m.i])]
+    p_j = cameras.params[int(camera_of_image[m.j])]
+    x_i, x_j = pixels_to_rays(m.uv_i, p_i), pixels_to_rays(m.uv_j, p_j)
+    x_i, x_j = x_i / x_i[:, 2:3], x_j / x_j[:, 2:3]
+    Ex, Etx = x_i @ E.T, x_j @ E
+    num = np.sum(x_j * Ex, 1) ** 2
+    den = Ex[:, 0] ** 2 + Ex[:, 1] ** 2 + Etx[:, 0] ** 2 + Etx[:, 1] ** 2
+    return np.sqrt(num / np.maximum(den, 1e-300)) * float(p_i[0])
+
+
 def agreeing_groups(
-    matches: list[PairMatches], rotations: np.ndarray, registered: np.ndarray, max_error_deg: float
+    matches: list[PairMatches],
+    poses: Poses,
+    cameras: Cameras,
+    camera_of_image: np.ndarray,
+    max_error_px: float,
 ) -> list[np.ndarray]:
-    """The registered images grouped by the verified pairs that agree with a model's rotations.
+    """The registered images of a model grouped by the verified pairs that agree with it.
 
-    matches: verified pairs (``R_ji`` cam_j_from_cam_i); rotations: (N, 3, 3) cam_from_world of
-    the model; registered: (N,) bool. A pair agrees when ``R_ji`` is within ``max_error_deg`` of
-    the model's relative rotation ``R_j R_i^T``. Returns the connected components of the
-    registered images under the agreeing pairs, largest first, as arrays of image indices.
+    A pair agrees when the median epipolar distance of its correspondences to the model's
+    relative pose (``epipolar_error_px``) is at most ``max_error_px``; pairs without
+    correspondences carry no evidence and never agree. Returns the connected components of the
+    registered images (``poses.registered``) under the agreeing pairs, largest first, as arrays
+    of image indices.
 
-    Why: in a correct model every part of the capture is tied to the rest by pairs that the model
-    reproduces. A group of views hung on wrong pairs (a symmetric object matched the wrong way
-    round) is placed by them, and bundle adjustment then moves it away from every pair joining it
-    to the others, so the model's agreeing pairs no longer connect it (measured on
-    ``nerf_synthetic_lego`` in sequential mode: groups of 13, 11, 4, 4 and single views, placed
-    33, 129 and 146 deg apart). A single view outside the largest group can also mean only that
-    its pairs are poor (on ``kitti_short_straight`` two such views are within 1 deg of the truth).
+    Why: in a correct model every part of the capture is tied to the rest by pairs whose
+    correspondences the model reproduces. A group of views hung on wrong pairs (a symmetric
+    object matched the wrong way round) is placed by them, and the correct pairs joining it to
+    the other views then contradict the model by tens of degrees (measured on
+    ``nerf_synthetic_lego`` in sequential mode, at 2 px: groups of 27 and 9 views, the 9 placed
+    ~146 deg wrong; in exhaustive mode 36 and 4, the 4 attached through a wrong pair; one group
+    on every other posed set, whose pairs' median distances are below 1 px for 90 % of them).
+    The pairs' own relative rotations are no such test: on ``dtu_scan65`` (a narrow field of
+    view) many disagree with a correct model by more than 5 deg.
     """
-    registered = np.asarray(registered, bool)
+    registered = np.asarray(poses.registered, bool)
     n = registered.shape[0]
     ii, jj = [], []
     for m in matches:
-        if not (registered[m.i] and registered[m.j]):
+        if not (registered[m.i] and registered[m.j]) or m.uv_i.shape[0] == 0:
             continue
-        if _angle_deg(m.R_ji.T @ (rotations[m.j] @ rotations[m.i].T)) <= max_error_deg:
+        if float(np.median(epipolar_error_px(m, poses, cameras, camera_of_image))) <= max_error_px:
             ii.append(m.i)
             jj.append(m.j)
     A = sp.coo_matrix((np.ones(len(ii)), (ii, jj)), shape=(n, n))

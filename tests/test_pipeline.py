@@ -116,10 +116,10 @@ def test_model_checks_warn_on_a_model_that_looks_wrong():
     one_group = _model_checks(np.zeros(4, bool), np.ones(100, bool), [40])
     assert one_group[1] == () and one_group[0]["unconfirmed_view_fraction"] == 0.0
     # nerf_synthetic_lego in sequential mode: a model whose agreeing pairs split it
-    split = _model_checks(np.zeros(4, bool), np.ones(100, bool), [13, 11, 4, 4, 1, 1, 1, 1])
-    assert len(split[1]) == 1 and "19 of 36 registered views form 3 group(s)" in split[1][0]
-    assert split[0]["unconfirmed_view_fraction"] == pytest.approx(23 / 36)
-    # kitti_short_straight: two single views with poor pairs only, placed right by their tracks
+    split = _model_checks(np.zeros(4, bool), np.ones(100, bool), [27, 9])
+    assert len(split[1]) == 1 and "9 of 36 registered views form 1 group(s)" in split[1][0]
+    assert split[0]["unconfirmed_view_fraction"] == pytest.approx(9 / 36)
+    # single views outside the largest group are counted, not warned about (their pairs may be poor)
     singles = _model_checks(np.zeros(4, bool), np.ones(100, bool), [49, 1, 1])
     assert singles[1] == () and singles[0]["unconfirmed_view_fraction"] == pytest.approx(2 / 51)
 

@@ -341,32 +341,56 @@ def test_a_look_alike_pair_on_triangles_is_rejected_by_the_cycle_filter():
     assert rotation_cycle_filter(rotations, 10.0) == {(5, 7)}
 
 
-def test_agreeing_groups_split_a_model_that_hangs_a_group_on_a_wrong_pair():
-    """A correct model (pair rotations 1 deg noisy) is one group. When views 5-7 are placed wrongly
-    by a wrong joining pair (40 deg off), bundle adjustment settles between it and the correct
-    pairs (here 30 deg off): neither agrees with the model any more, and it splits in two groups."""
-    n = 8
-    R, t = _poses(n, seed=4)
-    rng = np.random.default_rng(1)
-    pairs = [(i, j) for i in range(n) for j in range(i + 1, n) if j - i <= 2]
-    noisy = []
-    for i, j in pairs:
-        m = _match(i, j, R, t)
-        noisy.append(replace(m, R_ji=so3_exp(rng.normal(size=3) * np.radians(1.0) / np.sqrt(3)) @ m.R_ji))
-    registered = np.ones(n, bool)
-    groups = agreeing_groups(noisy, R, registered, max_error_deg=5.0)
-    assert [g.tolist() for g in groups] == [list(range(n))]
-    def turned(deg: float) -> np.ndarray:  # views 5-7 turned as a group about one axis
-        out = R.copy()
-        out[5:] = R[5:] @ so3_exp(np.array([0.0, np.radians(deg), 0.0])).T
-        return out
+def _orbit(n: int, step_deg: float = 15.0) -> tuple[np.ndarray, np.ndarray]:
+    """Cameras on a circle of radius 5 around the origin, looking at it (cam_from_world)."""
+    R, t = np.zeros((n, 3, 3)), np.zeros((n, 3))
+    for k in range(n):
+        a = np.radians(step_deg * k)
+        c = 5.0 * np.array([np.sin(a), 0.0, -np.cos(a)])
+        z = -c / np.linalg.norm(c)
+        x = np.cross(np.array([0.0, 1.0, 0.0]), z)
+        R[k] = np.stack([x, np.cross(z, x), z])
+        t[k] = -R[k] @ c
+    return R, t
 
-    wrong = _match(4, 5, turned(40.0), t)  # the wrong pair that placed them
-    R_bad = turned(30.0)
-    assert agreeing_groups([wrong], turned(40.0), registered, 5.0)[0].tolist() == [4, 5]
-    groups = agreeing_groups(noisy + [wrong], R_bad, registered, max_error_deg=5.0)
+
+def test_agreeing_groups_split_a_model_that_hangs_a_group_on_a_wrong_pair():
+    """The pairs of a correct model (0.3 px noise) agree with it: one group. A model that places
+    views 5-7 wrongly as a group (their orbit tilted 40 deg about the object, as a wrong joining pair would)
+    keeps their pairs among themselves but contradicts the correct pairs joining them to views
+    0-4: two groups. Unregistered images belong to no group."""
+    from glob3r_ns.types import Cameras, Poses
+    from glob3r_ns.view_graph import epipolar_error_px
+
+    n = 8
+    R, t = _orbit(n)
+    rng = np.random.default_rng(0)
+    X = rng.uniform(-1.0, 1.0, size=(200, 3))
+    cams = Cameras(np.array([[300.0, 300.0, 160.0, 120.0, 0, 0, 0, 0]]), np.array([[320, 240]]))
+    K = cams.K(0)
+
+    def uv(k: int) -> np.ndarray:
+        x = (X @ R[k].T + t[k]) @ K.T
+        return x[:, :2] / x[:, 2:] + rng.normal(scale=0.3, size=(X.shape[0], 2))
+
+    obs = [uv(k) for k in range(n)]
+    matches = []
+    for i in range(n):
+        for j in range(i + 1, min(i + 3, n)):
+            m = _match(i, j, R, t)
+            matches.append(replace(m, uv_i=obs[i], uv_j=obs[j], kp_i=np.arange(200), kp_j=np.arange(200)))
+    camera_of_image = np.zeros(n, np.int64)
+    truth = Poses(R, t, np.ones(n, bool))
+    assert np.median(epipolar_error_px(matches[0], truth, cams, camera_of_image)) < 0.5
+    groups = agreeing_groups(matches, truth, cams, camera_of_image, max_error_px=2.0)
+    assert [g.tolist() for g in groups] == [list(range(n))]
+    Q = so3_exp(np.array([np.radians(40.0), 0.0, 0.0]))  # world rotation about the object
+    R_bad = R.copy()
+    R_bad[5:] = R[5:] @ Q.T  # centres rotated by Q, relative poses within 5-7 unchanged
+    wrong = Poses(R_bad, t, np.ones(n, bool))
+    groups = agreeing_groups(matches, wrong, cams, camera_of_image, max_error_px=2.0)
     assert [g.tolist() for g in groups] == [[0, 1, 2, 3, 4], [5, 6, 7]]
-    # unregistered images belong to no group
+    registered = np.ones(n, bool)
     registered[7] = False
-    groups = agreeing_groups(noisy + [wrong], R_bad, registered, max_error_deg=5.0)
+    groups = agreeing_groups(matches, replace(wrong, registered=registered), cams, camera_of_image, 2.0)
     assert [g.tolist() for g in groups] == [[0, 1, 2, 3, 4], [5, 6]]
