@@ -586,8 +586,8 @@ def _model_checks(
             f"{sum(hung)} of {sum(sizes)} registered views form {len(hung)} group(s) of "
             f"{', '.join(map(str, hung))} views that agree among themselves and with no image pair "
             f"joining them to the largest group ({sizes[0]} views): they are likely placed wrongly "
-            "(repeated or symmetric structure?); matching more pairs (--pipeline.window-mode "
-            "exhaustive) may help"
+            "(repeated or symmetric structure?); with sequential windows, --pipeline.window-mode "
+            "exhaustive matches and checks more pairs"
         )
     if rot_out > 0.25:
         warnings.append(

@@ -99,7 +99,9 @@ def _angle_deg(R: np.ndarray) -> np.ndarray:
     return np.degrees(np.arccos(np.clip(c, -1.0, 1.0)))
 
 
-def epipolar_error_px(m: PairMatches, poses: Poses, cameras: Cameras, camera_of_image: np.ndarray) -> np.ndarray:
+def epipolar_error_px(
+    m: PairMatches, poses: Poses, cameras: Cameras, camera_of_image: np.ndarray
+) -> np.ndarray:
     """(M,) Sampson distance in pixels of each correspondence of ``m`` to the epipolar geometry
     of a model: ``E = [t]x R`` from the model's relative pose of images ``m.i``, ``m.j`` (poses
     cam_from_world), rays undistorted with the model's cameras, scaled by the focal of ``m.i``.
