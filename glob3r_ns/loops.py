@@ -62,6 +62,14 @@ class LoopConfig:
     """Most loop candidates per keyframe (the most similar ones)."""
     neighbours: int = 1
     """Keyframes on either side of each candidate keyframe added to its loop window."""
+    near_pairs: int = 2
+    """Besides the keyframes, each loop window holds the frames of this many most similar pairs
+    (by global descriptor) among the frames near its two keyframes (``near_radius``): keyframes
+    are sparse, so the keyframes of a revisit can be a wide baseline apart while some of their
+    neighbouring frames nearly coincide (0: keyframes only)."""
+    near_radius: int | None = None
+    """Positions on either side of each loop keyframe searched for ``near_pairs`` (None: the
+    window stride, the frames that shared a window with the keyframe)."""
     max_cycle_error_deg: float = 5.0
     """Triangle closure threshold for loop pairs."""
     pose_graph_pass: bool = False

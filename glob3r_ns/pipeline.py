@@ -435,11 +435,16 @@ def run_pipeline(
             lc.max_per_keyframe,
             lc.neighbours,
             first_index=len(plan.windows),
+            near_radius=plan.stride if lc.near_radius is None else lc.near_radius,
+            near_pairs=lc.near_pairs,
         )
         with stages.stage("loop windows", total=len(loop_windows)) as advance:
             loop_preds = []
             for window in loop_windows:
-                loop_preds.append(_predict(frontend, images, window, keyframes, cache))
+                # every frame of a loop window counts as a keyframe, so that all its pairs are
+                # matched (its near frames are chosen to overlap across the loop)
+                window_keys = tuple(sorted(set(keyframes) | set(window.frames)))
+                loop_preds.append(_predict(frontend, images, window, window_keys, cache))
                 advance()
             loop_preds, loop_report = filter_loop_predictions(
                 predictions, loop_preds, position, gap, lc.max_cycle_error_deg

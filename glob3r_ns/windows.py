@@ -127,6 +127,8 @@ def plan_loop_windows(
     max_per_keyframe: int = 2,
     neighbours: int = 1,
     first_index: int = 0,
+    near_radius: int = 0,
+    near_pairs: int = 0,
 ) -> list[Window]:
     """Extra windows joining similar keyframes that are far apart in the sequence.
 
@@ -141,6 +143,13 @@ def plan_loop_windows(
     and b and up to ``neighbours`` keyframes on either side of each (in sequence order), so
     that its cross pairs close triangles with the sequential pairs (what the outlier checks
     need). Windows are numbered from ``first_index``, in order of decreasing similarity.
+
+    Keyframes are sparse (one per strong change of view), so the two keyframes of a revisit can
+    be far apart in viewpoint even where the path passes close to itself. With ``near_pairs`` >
+    0 each window also gets the ``near_pairs`` most similar pairs (x, y) of any frames within
+    ``near_radius`` positions of a and of b (x near a, y near b, more than ``min_gap`` apart, no
+    frame in two of them): the best-overlapping views of the revisit, which need not be
+    keyframes.
     """
     keys = sorted({int(k) for k in keyframes}, key=lambda k: position[k])
     if len(keys) < 2:
@@ -157,6 +166,34 @@ def plan_loop_windows(
             candidates.append((float(S[a, b]), a, b))
     windows: list[Window] = []
     picked: list[tuple[int, int]] = []
+    position = np.asarray(position)
+    by_position = np.argsort(np.where(position >= 0, position, np.iinfo(np.int64).max), kind="stable")
+    by_position = by_position[: int((position >= 0).sum())]  # image of each position
+
+    def near(k: int) -> np.ndarray:
+        p = int(position[k])
+        return by_position[max(0, p - near_radius) : p + near_radius + 1]
+
+    def best_near_pairs(a: int, b: int) -> set[int]:
+        if near_pairs <= 0:
+            return set()
+        xs, ys = near(a), near(b)
+        S_near = np.asarray(similarity)[np.ix_(xs, ys)]
+        far = np.abs(position[xs][:, None] - position[ys][None, :]) > min_gap
+        used: set[int] = set()
+        out: set[int] = set()
+        chosen = 0
+        for flat in np.argsort(-np.where(far, S_near, -np.inf), axis=None, kind="stable"):
+            r, c = divmod(int(flat), len(ys))
+            if not far[r, c] or chosen >= near_pairs:
+                break
+            x, y = int(xs[r]), int(ys[c])
+            if x in used or y in used:
+                continue
+            used |= {x, y}
+            out |= {x, y}
+            chosen += 1
+        return out
 
     def side(r: int) -> range:
         return range(max(0, r - neighbours), min(len(keys), r + neighbours + 1))
@@ -165,7 +202,8 @@ def plan_loop_windows(
         if any(abs(a - pa) <= neighbours and abs(b - pb) <= neighbours for pa, pb in picked):
             continue
         picked.append((a, b))
-        frames = sorted({keys[x] for x in side(a)} | {keys[x] for x in side(b)}, key=lambda k: position[k])
+        frames = {keys[x] for x in side(a)} | {keys[x] for x in side(b)} | best_near_pairs(keys[a], keys[b])
+        frames = sorted(frames, key=lambda k: position[k])
         windows.append(Window(first_index + len(windows), tuple(frames)))
     return windows
 

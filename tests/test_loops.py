@@ -32,6 +32,26 @@ def test_plan_loop_windows_joins_similar_far_keyframes():
     assert plan_loop_windows(keys, S, np.arange(n), threshold=0.95, min_gap=20) == []
 
 
+def test_plan_loop_windows_adds_the_best_overlapping_near_frames():
+    # keyframes every 10 frames of 100; the revisit's best-overlapping views are frames 3 and 96
+    # (not keyframes): the window gets them beside the keyframes 0 / 10 and 80 / 90
+    n = 100
+    keys = list(range(0, n, 10))
+    S = np.eye(n)
+    S[0, 90] = S[90, 0] = 0.6
+    S[3, 96] = S[96, 3] = 0.95
+    S[5, 94] = S[94, 5] = 0.8
+    S[4, 96] = S[96, 4] = 0.9  # shares frame 96 with the best pair: not a second pair
+    S[2, 8] = S[8, 2] = 0.99  # close in the sequence: never a loop pair
+    kw = {"threshold": 0.5, "min_gap": 20, "neighbours": 1, "near_radius": 10}
+    (one,) = plan_loop_windows(keys, S, np.arange(n), near_pairs=1, **kw)
+    assert one.frames == (0, 3, 10, 80, 90, 96)
+    (two,) = plan_loop_windows(keys, S, np.arange(n), near_pairs=2, **kw)
+    assert two.frames == (0, 3, 5, 10, 80, 90, 94, 96)
+    (none,) = plan_loop_windows(keys, S, np.arange(n), near_pairs=0, **kw)
+    assert none.frames == (0, 10, 80, 90)
+
+
 def _pair(i, j, R_ji, inliers=50):
     one = np.zeros(1, dtype=np.int64)
     return PairMatches(
