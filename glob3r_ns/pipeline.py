@@ -394,10 +394,17 @@ def run_pipeline(
     sequential = config.window_mode == "sequential" or (
         config.window_mode == "auto" and (images.ordered or n > config.max_exhaustive)
     )
+    cache = None
+    if config.cache_dir is not None:
+        cache = WindowCache(Path(config.cache_dir), images, frontend.name, config.frontend)
     descriptors = None
     if sequential and (not images.ordered or config.loops.enabled) and n > 1:
         with stages.stage("retrieval"):
-            descriptors = global_descriptors(_local_descriptors(frontend, images), config.retrieval)
+            descriptors = None if cache is None else cache.load_descriptors(config.retrieval)
+            if descriptors is None:
+                descriptors = global_descriptors(_local_descriptors(frontend, images), config.retrieval)
+                if cache is not None:
+                    cache.store_descriptors(config.retrieval, descriptors)
     with stages.stage("windows"):
         plan = plan_windows(
             n,
@@ -408,9 +415,6 @@ def run_pipeline(
             config.max_exhaustive,
             descriptors=None if images.ordered else descriptors,
         )
-    cache = None
-    if config.cache_dir is not None:
-        cache = WindowCache(Path(config.cache_dir), images, frontend.name, config.frontend)
     predictions: list[WindowPrediction] = []
     keyframes: tuple[int, ...] = ()
     with stages.stage(f"frontend ({frontend.name})", total=len(plan.windows)) as advance:

@@ -12,6 +12,11 @@ the window's output depends on:
   the keyframe rule reads);
 - the frontend's name and its config (``repr`` of the frozen dataclass), and ``VERSION``.
 
+The set's global descriptors for retrieval (``retrieval.global_descriptors``) are kept beside the
+windows, in ``<folder>/descriptors-<key>.npy``, keyed by every image's content hash (in order),
+the frontend's name and config (whose local features they pool) and the retrieval config; a
+resumed run then skips the pass over every image that computes them.
+
 So a changed image invalidates exactly the windows that hold it (and any later window whose
 inherited keyframes change because of it), and a changed option invalidates every window.
 Files are written to a temporary name and renamed, so a kill mid-write leaves no half entry;
@@ -119,6 +124,40 @@ class WindowCache:
         try:
             with os.fdopen(fd, "wb") as fh:
                 pickle.dump({"prediction": pred, "state": state}, fh, protocol=pickle.HIGHEST_PROTOCOL)
+            os.replace(tmp, path)
+        except BaseException:
+            Path(tmp).unlink(missing_ok=True)
+            raise
+
+    def descriptors_key(self, retrieval_config: object) -> str:
+        """Hex key of the set's global descriptors (module docstring)."""
+        h = hashlib.sha256(f"glob3r retrieval cache {VERSION}\n".encode())
+        h.update(f"{self.frontend_name}\n{self.frontend_config!r}\n{retrieval_config!r}\n".encode())
+        for i in range(len(self.images)):
+            h.update(f"{self.image_hash(i)}\n".encode())
+        return h.hexdigest()
+
+    def load_descriptors(self, retrieval_config: object) -> np.ndarray | None:
+        """(N, E) global descriptors stored by an earlier run with the same inputs, or None."""
+        path = self.folder / f"descriptors-{self.descriptors_key(retrieval_config)}.npy"
+        try:
+            d = np.load(path, allow_pickle=False)
+        except FileNotFoundError:
+            return None
+        except (OSError, ValueError, EOFError) as err:
+            logger.warning("retrieval cache entry %s unreadable (%s); recomputing", path.name, err)
+            return None
+        if d.ndim != 2 or d.shape[0] != len(self.images):
+            return None
+        return d
+
+    def store_descriptors(self, retrieval_config: object, descriptors: np.ndarray) -> None:
+        """Write the (N, E) global descriptors atomically."""
+        path = self.folder / f"descriptors-{self.descriptors_key(retrieval_config)}.npy"
+        fd, tmp = tempfile.mkstemp(prefix=".tmp_", suffix=".npy", dir=self.folder)
+        try:
+            with os.fdopen(fd, "wb") as fh:
+                np.save(fh, np.asarray(descriptors), allow_pickle=False)
             os.replace(tmp, path)
         except BaseException:
             Path(tmp).unlink(missing_ok=True)

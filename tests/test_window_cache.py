@@ -21,7 +21,7 @@ def sequence(tmp_path_factory):
     return load_image_set(folder / "images", None, True)
 
 
-_CONFIG = PipelineConfig(window_size=5, window_stride=2)
+_CONFIG = PipelineConfig(window_size=5, window_stride=2, depth=False)  # poses only: fast
 
 
 class _Killed(RuntimeError):
@@ -60,6 +60,12 @@ def test_resume_after_a_kill_equals_an_uninterrupted_run(sequence, tmp_path, mon
     assert len(list(Path(cfg.cache_dir).glob("*.pkl"))) == 2
     calls.clear()
     _record_predict(monkeypatch, calls)
+    from glob3r_ns import pipeline
+
+    def no_retrieval(*args, **kwargs):
+        raise AssertionError("the resumed run recomputed the retrieval descriptors")
+
+    monkeypatch.setattr(pipeline, "global_descriptors", no_retrieval)
     resumed = run_pipeline(sequence, cfg)
     assert calls[:1] == [2] and 0 not in calls and 1 not in calls  # only the windows left were computed
     for a, b in zip(_poses(reference), _poses(resumed), strict=True):
@@ -81,6 +87,7 @@ def test_changed_image_or_option_invalidates(sequence, tmp_path, monkeypatch):
     calls: list[int] = []
     _record_predict(monkeypatch, calls)
     run_pipeline(edited, cfg)
+    assert len(list(Path(cfg.cache_dir).glob("descriptors-*.npy"))) == 2  # retrieval redone too
     sequential_calls = {c for c in calls if c < len(windows)}
     assert sequential_calls == {w.index for w in windows if changed in w.frames}
     calls.clear()

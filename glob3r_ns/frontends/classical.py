@@ -443,7 +443,7 @@ class ClassicalFrontend:
         cfg = self.config
         Ki = Ks[int(images.camera_of_image[g.i])]
         Kj = Ks[int(images.camera_of_image[g.j])]
-        uv_i, uv_j = self._features[g.i].uv[g.idx_i], self._features[g.j].uv[g.idx_j]
+        uv_i, uv_j = self.features(images, g.i).uv[g.idx_i], self.features(images, g.j).uv[g.idx_j]
         if images.known_cameras is not None:
             ci, cj = int(images.camera_of_image[g.i]), int(images.camera_of_image[g.j])
             dist_i, dist_j = images.known_cameras.params[ci, 4:8], images.known_cameras.params[cj, 4:8]
