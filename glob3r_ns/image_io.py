@@ -38,6 +38,7 @@ import cv2
 import numpy as np
 from PIL import Image, ImageOps, UnidentifiedImageError
 
+from .spill import SpilledImages
 from .types import CameraModel, Cameras, ImageSet
 
 __all__ = [
@@ -348,6 +349,7 @@ def load_image_set(
     recursive: bool = False,
     background: tuple[int, int, int] = (255, 255, 255),
     skip_corrupt: bool = False,
+    max_resident: int | None = None,
 ) -> ImageSet:
     """Load every image in ``root`` (see module docstring for formats, order and cameras).
 
@@ -362,6 +364,9 @@ def load_image_set(
     background: RGB colour that transparent pixels are composited over.
     skip_corrupt: drop files that cannot be decoded (with a warning) instead of failing, as long
         as at least two images remain.
+    max_resident: for sets of more images than this, ``ImageSet.images`` is a
+        ``spill.SpilledImages``: each image is decoded once, and its working-resolution copy
+        kept on disk beyond the ``max_resident`` most recently used (None: all in memory).
 
     Raises ImageLoadError for a missing or empty folder, undecodable files (all named), or
     fewer than two usable images.
@@ -373,7 +378,9 @@ def load_image_set(
     if not paths:
         raise ImageLoadError(_empty_message(root, recursive))
 
-    names, images, orig_sizes, bad = [], [], [], []
+    names, orig_sizes, bad = [], [], []
+    spill = max_resident is not None and len(paths) > max_resident
+    images = SpilledImages(max_resident) if spill else []
     for p in paths:
         try:
             full = load_image(p, background)
@@ -405,7 +412,8 @@ def load_image_set(
         )
 
     orig = np.asarray(orig_sizes, dtype=np.int64)
-    work = np.asarray([(im.shape[1], im.shape[0]) for im in images], dtype=np.int64)
+    work = np.asarray([(sh[1], sh[0]) for sh in (images.shapes if spill else (im.shape for im in images))])
+    work = work.astype(np.int64)
     scales = work.max(axis=1) / orig.max(axis=1)
     size_ids: dict[tuple[int, int], int] = {}
     camera_of_image = np.asarray([size_ids.setdefault(tuple(s), len(size_ids)) for s in orig], dtype=np.int64)
@@ -421,8 +429,9 @@ def load_image_set(
     if known_intrinsics is not None:
         known = _known_cameras(known_intrinsics, names, orig, work, camera_of_image)
 
-    for im in images:
-        im.setflags(write=False)  # stage values are read-only by convention; make it so
+    if not spill:  # (spilled images are read-only already)
+        for im in images:
+            im.setflags(write=False)  # stage values are read-only by convention; make it so
     return ImageSet(
         root=root,
         names=names,

@@ -133,6 +133,9 @@ class PipelineConfig:
     """Keep each window's frontend output here and reuse it (``window_cache``): a killed run
     started again with the same folder resumes after the last finished window; an entry is
     used only when the window's images and the frontend options are unchanged."""
+    max_resident_images: int | None = 256
+    """Sets of more images than this keep only the most recently used this many in memory at
+    working resolution, the others in a temporary folder (``spill``); None: all in memory."""
     intrinsics_selection: IntrinsicsConfig = field(default_factory=IntrinsicsConfig)
     """Which estimated intrinsics the refinement frees (``intrinsics.select_intrinsics``) and the
     checks every camera and image must pass before a result is returned."""
@@ -592,7 +595,13 @@ def _model_checks(
 def load_images(image_dir: Path, config: PipelineConfig) -> ImageSet:
     """Load ``image_dir`` at the working resolution the config asks for."""
     ordered = {"auto": None, "yes": True, "no": False}[config.ordered]
-    return load_image_set(Path(image_dir), config.max_image_size, ordered, config.intrinsics)
+    return load_image_set(
+        Path(image_dir),
+        config.max_image_size,
+        ordered,
+        config.intrinsics,
+        max_resident=config.max_resident_images,
+    )
 
 
 def reconstruct(

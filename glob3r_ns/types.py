@@ -15,6 +15,7 @@ Conventions (stated once here, converted only at the edges):
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from enum import Enum
 from pathlib import Path
@@ -87,7 +88,8 @@ class ImageSet:
     """The input images at working resolution.
 
     names: file names relative to ``root`` (sorted; the index of a name is the image id).
-    images: list of (H, W, 3) uint8 RGB arrays at working resolution.
+    images: sequence of (H, W, 3) uint8 RGB arrays at working resolution: a list, or for long
+        sets a ``spill.SpilledImages`` that keeps only the recently used ones in memory.
     original_sizes: (N, 2) int ``(width, height)`` of the files on disk (after EXIF rotation).
     scales: (N,) float, working / original size (same factor on both axes).
     ordered: whether the input is a sequence (video, numbered frames) rather than a set.
@@ -97,7 +99,7 @@ class ImageSet:
 
     root: Path
     names: list[str]
-    images: list[np.ndarray]
+    images: Sequence[np.ndarray]
     original_sizes: np.ndarray
     scales: np.ndarray
     ordered: bool
@@ -109,7 +111,8 @@ class ImageSet:
 
     def size(self, i: int) -> tuple[int, int]:
         """(width, height) of image ``i`` at working resolution."""
-        h, w = self.images[i].shape[:2]
+        shapes = getattr(self.images, "shapes", None)  # spill.SpilledImages: without reading it
+        h, w = (shapes[i] if shapes is not None else self.images[i].shape)[:2]
         return w, h
 
 

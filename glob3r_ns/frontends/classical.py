@@ -1,6 +1,7 @@
 """Classical frontend: SIFT features, mutual-NN + ratio matching, RANSAC two-view geometry.
 
-Per image (cached for the whole run, so keypoint ids are stable across windows): OpenCV SIFT
+Per image (cached for the whole run, so keypoint ids are stable across windows; beyond
+``max_resident_features`` images in a temporary folder, ``spill``): OpenCV SIFT
 keypoints (in working-resolution pixels) and RootSIFT descriptors. Keypoint id = index into that image's feature list.
 Pixel coordinates: OpenCV puts the top-left pixel centre at (0, 0); we add 0.5 at extraction so
 everything downstream uses the COLMAP convention (top-left pixel centre at (0.5, 0.5)).
@@ -67,6 +68,7 @@ import torch
 from glob3r_ns import two_view
 from glob3r_ns.calibration import estimate_shared_focal
 from glob3r_ns.geometry import project_to_so3
+from glob3r_ns.spill import SpillStore
 from glob3r_ns.types import FramePrior, ImageSet, PairMatches, Window, WindowPrediction
 from glob3r_ns.view_graph import closure_check, rotation_cycle_filter
 from glob3r_ns.windows import select_keyframes
@@ -168,6 +170,10 @@ class ClassicalFrontendConfig:
     to calibrate from, and as the weak prior of self-calibration (``calibration`` module)."""
     device: str = "cpu"
     """Torch device for descriptor matching."""
+    max_resident_features: int | None = 256
+    """Features of at most this many images are held in memory; those of the others (least
+    recently used) are kept in a temporary folder and read back when used (``spill``), so
+    that a long sequence holds about a window's worth. None: all in memory."""
 
 
 @dataclass(frozen=True)
@@ -254,7 +260,7 @@ class ClassicalFrontend:
 
     def __init__(self, config: ClassicalFrontendConfig | None = None) -> None:
         self.config = config or ClassicalFrontendConfig()
-        self._features: dict[int, Features] = {}
+        self._features = SpillStore(self.config.max_resident_features, prefix="glob3r_features_")
         self._pairs: dict[tuple[int, int], PairGeometry | None] = {}
         self._screen: dict[tuple[int, int], int] = {}
         self._sift = cv2.SIFT_create(
@@ -284,8 +290,9 @@ class ClassicalFrontend:
                 pts = np.array([kps[k].pt for k in order], dtype=np.float64) + (x0, y0)
                 uv = (pts + 0.5) * back
                 d = _rootsift(desc[order])
-            self._features[i] = Features(uv, torch.from_numpy(d).to(self.config.device))
-        return self._features[i]
+            self._features.put(i, {"uv": uv, "desc": d})
+        rec = self._features.get(i)
+        return Features(rec["uv"], torch.from_numpy(rec["desc"]).to(self.config.device))
 
     # ---- matching -------------------------------------------------------------------------
     def _putative(
