@@ -6,11 +6,15 @@
 Synthetic: the 'ring' scene filmed by one closed 360-degree orbit of N frames (consecutive
 frames 360 / N degrees apart; the last frame is next to the first, so the loop must close).
 Rendered once per N into ``--work`` (reused by later runs), then reconstructed with default
-options in a fresh subprocess, so that time and peak RSS are per run. Reported: registered,
+options but dense depth off (poses are measured here; COLMAP computes no depth either) in a
+fresh subprocess, so that time and peak RSS are per run. Reported: registered,
 AUC@30, the first-to-last-frame error (relative rotation and translation direction between
 frame 0 and frame N-1, in degrees: a seam shows here), seconds per frame, peak RSS, loops
 (windows / verified loop pairs / kept), and the growth ratio of the time per frame against
-the shortest run. ``--rpy`` adds ``../shared/data/tum_fr1_rpy`` (238 frames, many revisits),
+the shortest run. ``--resume-frames N`` kills a run of the N-frame orbit (SIGKILL once half of its windows are
+cached), resumes it, and prints the largest pose difference against an uninterrupted run and
+the resumed run's frontend time against the uninterrupted run's share of the windows left.
+``--rpy`` adds ``../shared/data/tum_fr1_rpy`` (238 frames, many revisits),
 with COLMAP incremental on the same images in the same run when ``--colmap`` is given.
 """
 
@@ -40,7 +44,9 @@ def _render(folder: Path, n: int, width: int, height: int) -> Path:
     return folder / "images"
 
 
-def _worker(method: str, image_dir: Path, pose_graph_pass: bool = False) -> dict:
+def _worker(
+    method: str, image_dir: Path, pose_graph_pass: bool = False, cache_dir: Path | None = None
+) -> dict:
     import resource
 
     import torch
@@ -52,7 +58,9 @@ def _worker(method: str, image_dir: Path, pose_graph_pass: bool = False) -> dict
         from glob3r_ns.loops import LoopConfig
         from glob3r_ns.pipeline import PipelineConfig, reconstruct
 
-        cfg = PipelineConfig(loops=LoopConfig(pose_graph_pass=pose_graph_pass))
+        cfg = PipelineConfig(
+            loops=LoopConfig(pose_graph_pass=pose_graph_pass), cache_dir=cache_dir, depth=False
+        )
         res = reconstruct(image_dir, None, cfg)
         rec = res.reconstruction
         names, poses, stages = rec.names, rec.poses, res.timings
@@ -79,13 +87,15 @@ def _worker(method: str, image_dir: Path, pose_graph_pass: bool = False) -> dict
     }
 
 
-def _run(method: str, image_dir: Path, pose_graph_pass: bool = False) -> dict:
+def _command(method: str, image_dir: Path, pose_graph_pass: bool, cache_dir: Path | None) -> list[str]:
     extra = ["--pose-graph-pass"] if pose_graph_pass else []
+    extra += ["--cache-dir", str(cache_dir)] if cache_dir is not None else []
+    return [sys.executable, __file__, "--worker", method, "--image-dir", str(image_dir), *extra]
+
+
+def _run(method: str, image_dir: Path, pose_graph_pass: bool = False, cache_dir: Path | None = None) -> dict:
     out = subprocess.run(
-        [sys.executable, __file__, "--worker", method, "--image-dir", str(image_dir), *extra],
-        capture_output=True,
-        text=True,
-        check=False,
+        _command(method, image_dir, pose_graph_pass, cache_dir), capture_output=True, text=True, check=False
     )
     if out.returncode != 0:
         raise RuntimeError(f"{method} on {image_dir} failed:\n{out.stderr[-3000:]}")
@@ -118,6 +128,48 @@ def _score(r: dict, gt_path: Path) -> dict:
     }
 
 
+def _frontend_seconds(r: dict) -> float:
+    return sum(
+        v for k, v in r["stages"].items() if k.startswith("frontend") or k in ("retrieval", "loop windows")
+    )
+
+
+def _resume(image_dir: Path, work: Path, pose_graph_pass: bool) -> None:
+    """Kill a run (SIGKILL) once half of its sequential windows are cached, resume it, and compare
+    with an uninterrupted run: pose difference and the resumed run's frontend time against the
+    uninterrupted one's share of the windows that were left."""
+    import shutil
+    import signal
+
+    for name in ("resume_full", "resume_killed"):
+        shutil.rmtree(work / name, ignore_errors=True)
+    full = _run("ours", image_dir, pose_graph_pass, work / "resume_full")
+    total = len(list((work / "resume_full").glob("*.pkl")))
+    killed_dir = work / "resume_killed"
+    proc = subprocess.Popen(
+        _command("ours", image_dir, pose_graph_pass, killed_dir),
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    while proc.poll() is None and len(list(killed_dir.glob("*.pkl"))) < total // 2:
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    done = len(list(killed_dir.glob("*.pkl")))
+    resumed = _run("ours", image_dir, pose_graph_pass, killed_dir)
+    diff = max(float(np.abs(np.array(full[k]) - np.array(resumed[k])).max()) for k in ("R", "t"))
+    same_reg = full["registered"] == resumed["registered"]
+    expected = _frontend_seconds(full) * (total - done) / max(total, 1)
+    print(
+        f"resume: killed with {done}/{total} windows cached; poses max |diff| {diff:.2e} "
+        f"(registered equal: {same_reg}); frontend+retrieval s: uninterrupted {_frontend_seconds(full):.1f}, "
+        f"resumed {_frontend_seconds(resumed):.1f}, its share of the windows left {expected:.1f} "
+        f"(ratio {_frontend_seconds(resumed) / max(expected, 1e-9):.2f}); total s {full['seconds']:.1f} -> "
+        f"{resumed['seconds']:.1f}",
+        flush=True,
+    )
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--frames", nargs="*", type=int, default=[100, 400, 800])
@@ -127,11 +179,15 @@ def main() -> None:
     ap.add_argument("--work", type=Path, default=Path(tempfile.gettempdir()) / "glob3r_scale")
     ap.add_argument("--json", type=Path, help="also write all rows to this JSON file")
     ap.add_argument("--pose-graph-pass", action="store_true", help="LoopConfig.pose_graph_pass on")
+    ap.add_argument(
+        "--resume-frames", type=int, help="also kill and resume a run of the orbit of this many frames"
+    )
+    ap.add_argument("--cache-dir", type=Path, help=argparse.SUPPRESS)
     ap.add_argument("--worker", choices=("ours", "colmap"), help=argparse.SUPPRESS)
     ap.add_argument("--image-dir", type=Path, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.worker:
-        print(json.dumps(_worker(args.worker, args.image_dir, args.pose_graph_pass)))
+        print(json.dumps(_worker(args.worker, args.image_dir, args.pose_graph_pass, args.cache_dir)))
         return
     w, h = args.size
     header = (
@@ -160,6 +216,9 @@ def main() -> None:
         base = synthetic[0]
         growth = [f"{r['run']}: {r['sec_per_frame'] / base['sec_per_frame']:.2f}" for r in synthetic[1:]]
         print(f"time per frame against {base['run']} | " + " | ".join(growth))
+    if args.resume_frames:
+        folder = args.work / f"ring_{args.resume_frames}_{w}x{h}"
+        _resume(_render(folder, args.resume_frames, w, h), args.work, args.pose_graph_pass)
     if args.rpy:
         folder = DATA / "tum_fr1_rpy"
         if not folder.is_dir():
