@@ -134,6 +134,9 @@ class PipelineConfig:
     """Keep each window's frontend output here and reuse it (``window_cache``): a killed run
     started again with the same folder resumes after the last finished window; an entry is
     used only when the window's images and the frontend options are unchanged."""
+    max_resident_images: int | None = 256
+    """Sets of more images than this keep only the most recently used this many in memory at
+    working resolution, the others in a temporary folder (``spill``); None: all in memory."""
     intrinsics_selection: IntrinsicsConfig = field(default_factory=IntrinsicsConfig)
     """Which estimated intrinsics the refinement frees (``intrinsics.select_intrinsics``) and the
     checks every camera and image must pass before a result is returned."""
@@ -429,10 +432,17 @@ def _run_pipeline(images: ImageSet, config: PipelineConfig, progress, executor: 
     sequential = config.window_mode == "sequential" or (
         config.window_mode == "auto" and (images.ordered or n > config.max_exhaustive)
     )
+    cache = None
+    if config.cache_dir is not None:
+        cache = WindowCache(Path(config.cache_dir), images, frontend.name, config.frontend)
     descriptors = None
     if sequential and (not images.ordered or config.loops.enabled) and n > 1:
         with stages.stage("retrieval"):
-            descriptors = global_descriptors(_local_descriptors(frontend, images), config.retrieval)
+            descriptors = None if cache is None else cache.load_descriptors(config.retrieval)
+            if descriptors is None:
+                descriptors = global_descriptors(_local_descriptors(frontend, images), config.retrieval)
+                if cache is not None:
+                    cache.store_descriptors(config.retrieval, descriptors)
     with stages.stage("windows"):
         plan = plan_windows(
             n,
@@ -443,9 +453,6 @@ def _run_pipeline(images: ImageSet, config: PipelineConfig, progress, executor: 
             config.max_exhaustive,
             descriptors=None if images.ordered else descriptors,
         )
-    cache = None
-    if config.cache_dir is not None:
-        cache = WindowCache(Path(config.cache_dir), images, frontend.name, config.frontend)
     predictions: list[WindowPrediction] = []
     keyframes: tuple[int, ...] = ()
     with stages.stage(f"frontend ({frontend.name})", total=len(plan.windows)) as advance:
@@ -470,11 +477,16 @@ def _run_pipeline(images: ImageSet, config: PipelineConfig, progress, executor: 
             lc.max_per_keyframe,
             lc.neighbours,
             first_index=len(plan.windows),
+            near_radius=plan.stride if lc.near_radius is None else lc.near_radius,
+            near_pairs=lc.near_pairs,
         )
         with stages.stage("loop windows", total=len(loop_windows)) as advance:
             loop_preds = []
             for window in loop_windows:
-                loop_preds.append(_predict(frontend, images, window, keyframes, cache))
+                # every frame of a loop window counts as a keyframe, so that all its pairs are
+                # matched (its near frames are chosen to overlap across the loop)
+                window_keys = tuple(sorted(set(keyframes) | set(window.frames)))
+                loop_preds.append(_predict(frontend, images, window, window_keys, cache))
                 advance()
             loop_preds, loop_report = filter_loop_predictions(
                 predictions, loop_preds, position, gap, lc.max_cycle_error_deg
@@ -656,7 +668,13 @@ def _model_checks(
 def load_images(image_dir: Path, config: PipelineConfig) -> ImageSet:
     """Load ``image_dir`` at the working resolution the config asks for."""
     ordered = {"auto": None, "yes": True, "no": False}[config.ordered]
-    return load_image_set(Path(image_dir), config.max_image_size, ordered, config.intrinsics)
+    return load_image_set(
+        Path(image_dir),
+        config.max_image_size,
+        ordered,
+        config.intrinsics,
+        max_resident=config.max_resident_images,
+    )
 
 
 def reconstruct(

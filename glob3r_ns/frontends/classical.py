@@ -1,6 +1,7 @@
 """Classical frontend: SIFT features, mutual-NN + ratio matching, RANSAC two-view geometry.
 
-Per image (cached for the whole run, so keypoint ids are stable across windows): OpenCV SIFT
+Per image (cached for the whole run, so keypoint ids are stable across windows; beyond
+``max_resident_features`` images in a temporary folder, ``spill``): OpenCV SIFT
 keypoints (in working-resolution pixels) and RootSIFT descriptors. Keypoint id = index into that image's feature list.
 Pixel coordinates: OpenCV puts the top-left pixel centre at (0, 0); we add 0.5 at extraction so
 everything downstream uses the COLMAP convention (top-left pixel centre at (0.5, 0.5)).
@@ -68,6 +69,7 @@ import torch
 from glob3r_ns import two_view
 from glob3r_ns.calibration import estimate_shared_focal
 from glob3r_ns.geometry import project_to_so3
+from glob3r_ns.spill import SpillStore
 from glob3r_ns.types import FramePrior, ImageSet, PairMatches, Window, WindowPrediction
 from glob3r_ns.view_graph import closure_check, rotation_cycle_filter
 from glob3r_ns.windows import select_keyframes
@@ -169,6 +171,10 @@ class ClassicalFrontendConfig:
     to calibrate from, and as the weak prior of self-calibration (``calibration`` module)."""
     device: str = "cpu"
     """Torch device for descriptor matching."""
+    max_resident_features: int | None = 256
+    """Features of at most this many images are held in memory; those of the others (least
+    recently used) are kept in a temporary folder and read back when used (``spill``), so
+    that a long sequence holds about a window's worth. None: all in memory."""
 
 
 @dataclass(frozen=True)
@@ -295,7 +301,7 @@ class ClassicalFrontend:
     def __init__(self, config: ClassicalFrontendConfig | None = None, executor=None) -> None:
         self.config = config or ClassicalFrontendConfig()
         self.executor = executor
-        self._features: dict[int, Features] = {}
+        self._features = SpillStore(self.config.max_resident_features, prefix="glob3r_features_")
         self._pairs: dict[tuple[int, int], PairGeometry | None] = {}
         self._screen: dict[tuple[int, int], int] = {}
         # verified by the executor ahead of use; moved into _pairs when first read (so that
@@ -309,11 +315,12 @@ class ClassicalFrontend:
         """SIFT features of image ``i`` (computed once, then cached)."""
         if i not in self._features:
             self._set_features(i, *extract_features(images.images[i], self.config))
-        return self._features[i]
+        rec = self._features.get(i)
+        return Features(rec["uv"], torch.from_numpy(rec["desc"]).to(self.config.device))
 
     def _set_features(self, i: int, uv: np.ndarray, desc: np.ndarray) -> None:
         desc = desc if desc.flags.writeable else desc.copy()  # e.g. read from Ray's object store
-        self._features[i] = Features(uv, torch.from_numpy(desc).to(self.config.device))
+        self._features.put(i, {"uv": uv, "desc": desc})
         if self.executor is not None:  # into the executor's store once; pair jobs read it there
             self._shared_features[i] = self.executor.share((uv, desc))
 
@@ -456,7 +463,7 @@ class ClassicalFrontend:
         """Extract the features of ``frames`` not extracted yet, as one batch of executor jobs."""
         if self.executor is None:
             return
-        todo = sorted({int(f) for f in frames} - set(self._features))
+        todo = sorted(f for f in {int(f) for f in frames} if f not in self._features)
         if not todo:
             return
         for f in todo:
@@ -568,7 +575,7 @@ class ClassicalFrontend:
         cfg = self.config
         Ki = Ks[int(images.camera_of_image[g.i])]
         Kj = Ks[int(images.camera_of_image[g.j])]
-        uv_i, uv_j = self._features[g.i].uv[g.idx_i], self._features[g.j].uv[g.idx_j]
+        uv_i, uv_j = self.features(images, g.i).uv[g.idx_i], self.features(images, g.j).uv[g.idx_j]
         if images.known_cameras is not None:
             ci, cj = int(images.camera_of_image[g.i]), int(images.camera_of_image[g.j])
             dist_i, dist_j = images.known_cameras.params[ci, 4:8], images.known_cameras.params[cj, 4:8]
