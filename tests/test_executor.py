@@ -89,7 +89,14 @@ def ray_executor():
 
     # this module's helpers travel by value (the workers need not import the tests package)
     ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])
-    ray.init(num_cpus=2, include_dashboard=False, logging_level="ERROR")
+    for attempt in range(3):  # Ray gives its raylet 30 s to start: a loaded CI machine may need more
+        try:
+            ray.init(num_cpus=2, include_dashboard=False, logging_level="ERROR")
+            break
+        except Exception:  # noqa: BLE001 - "The current node timed out during startup"
+            ray.shutdown()
+            if attempt == 2:
+                raise
     try:
         yield RayExecutor()
     finally:
