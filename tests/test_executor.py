@@ -93,7 +93,7 @@ def ray_executor():
         try:
             ray.init(num_cpus=2, include_dashboard=False, logging_level="ERROR")
             break
-        except Exception:  # noqa: BLE001 - "The current node timed out during startup"
+        except Exception:  # Ray raises a bare Exception: "The current node timed out during startup"
             ray.shutdown()
             if attempt == 2:
                 raise
