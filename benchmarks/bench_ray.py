@@ -21,6 +21,7 @@ costs beyond its work) as a share of the frontend stage (tasks x overhead / (wor
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import subprocess
 import sys
@@ -62,7 +63,7 @@ def _worker(executor: str, image_dir: Path, workers: int, depth: bool) -> dict:
     t_start = time.perf_counter() - t1
     try:
         res = run_pipeline(images, cfg, executor=ex)
-        stats = ex.stats
+        stats = dataclasses.replace(ex.stats)  # before the empty tasks below
         noop = None
         if executor == "ray":
             n = 200
