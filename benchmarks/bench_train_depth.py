@@ -37,9 +37,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 def nerfacto_config(split_json: Path, depth: bool, iters: int, seed: int, downscale: int):
     """glob3r-(depth-)nerfacto with PsnrConfig.tiny's model sizes, one-process data manager,
     camera optimiser off."""
+    from glob3r_ns.configs.method_configs import glob3r_depth_nerfacto, glob3r_nerfacto
     from nerfstudio.data.datamanagers.base_datamanager import VanillaDataManagerConfig
 
-    from glob3r_ns.configs.method_configs import glob3r_depth_nerfacto, glob3r_nerfacto
     from glob3r_ns.evaluation.psnr import PsnrConfig
 
     tiny = PsnrConfig.tiny(iters)
@@ -165,7 +165,7 @@ def main() -> None:
     rows: dict[str, dict[str, list]] = {}
     with tempfile.TemporaryDirectory(prefix="bench_train_depth_") as tmp:
         for out in args.data:
-            split_json, source = prepare(out, Path(tmp) / f"work_{out.name}", args.downscale, args.num_train, False)
+            split_json, _source = prepare(out, Path(tmp) / f"work_{out.name}", args.downscale, args.num_train, False)
             res = rows.setdefault(out.name, {"nerfacto": [], "splatfacto": []})
             for seed in args.seeds:
                 if "nerfacto" in args.methods:

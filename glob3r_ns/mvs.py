@@ -291,7 +291,6 @@ def _make_view(image: np.ndarray, params: np.ndarray, scale: float, device, rays
 def _window_sum(x: torch.Tensor, r: int) -> torch.Tensor:
     """Sum over the (2r+1)^2 window of every pixel of (N, C, h, w), zeros outside the image
     (separable shifted adds: fewer and cheaper ops than avg_pool2d on the CPU)."""
-    h, w = x.shape[-2:]
     s = x.clone()
     for d in range(1, r + 1):
         s[..., d:] += x[..., :-d]
@@ -774,7 +773,7 @@ def prior_confidence(
     rays = {i: _make_view(images[i], params[i], 1.0, dev).rays for i in depths}
     out_d, out_c = {}, {}
     skipped = dict(dense.skipped)
-    for i in depths:
+    for i, depth in depths.items():
         count, checked = consistency_counts(
             depths, rays, poses, params, sources, i, config.consistency_px, config.consistency_depth
         )
@@ -783,7 +782,7 @@ def prior_confidence(
             continue
         prior_c = dense.confidence.get(i)
         c = (
-            torch.ones_like(depths[i])
+            torch.ones_like(depth)
             if prior_c is None
             else torch.from_numpy(prior_c.astype(np.float32)).to(dev)
         )

@@ -34,7 +34,8 @@ def _scene(**kw):
     return scene, points, tracks
 
 
-def _mvs(scene, points, tracks, config=MVSConfig(), **kw):
+def _mvs(scene, points, tracks, config=None, **kw):
+    config = MVSConfig() if config is None else config
     cam_of = np.zeros(len(scene.images), dtype=np.int64)
     return compute_mvs(scene.images, scene.cameras, cam_of, scene.poses, points, tracks, config, **kw)
 
