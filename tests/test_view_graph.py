@@ -341,7 +341,7 @@ def test_a_look_alike_pair_on_triangles_is_rejected_by_the_cycle_filter():
     assert rotation_cycle_filter(rotations, 10.0) == {(5, 7)}
 
 
-def _orbit(n: int, step_deg: float = 15.0) -> tuple[np.ndarray, np.ndarray]:
+def _circle_cameras(n: int, step_deg: float = 15.0) -> tuple[np.ndarray, np.ndarray]:
     """Cameras on a circle of radius 5 around the origin, looking at it (cam_from_world)."""
     R, t = np.zeros((n, 3, 3)), np.zeros((n, 3))
     for k in range(n):
@@ -363,7 +363,7 @@ def test_agreeing_groups_split_a_model_that_hangs_a_group_on_a_wrong_pair():
     from glob3r_ns.view_graph import epipolar_error_px
 
     n = 8
-    R, t = _orbit(n)
+    R, t = _circle_cameras(n)
     rng = np.random.default_rng(0)
     X = rng.uniform(-1.0, 1.0, size=(200, 3))
     cams = Cameras(np.array([[300.0, 300.0, 160.0, 120.0, 0, 0, 0, 0]]), np.array([[320, 240]]))
