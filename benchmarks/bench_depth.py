@@ -33,19 +33,23 @@ import numpy as np
 import torch
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
-SETS = {
-    "herzjesu": "strecha_herz_jesus_p25_x4/images",
-    "fountain": "strecha_fountain_p11_x4/images",
-    "entry": "strecha_entry_p10/images",
-    "tum": "tum_fr3_long_office/rgb",
-    "dtu": "dtu_scan65/images",
-    "lego": "nerf_synthetic_lego/train",
-    "kitti": "kitti_short_straight/images",
-    "rpy": "tum_fr1_rpy/images",
+from bench_reconstruct import discover_sets  # benchmarks/ is this script's folder (sys.path[0])
+
+SETS = {name: str(folder.relative_to(DATA)) for name, folder in discover_sets(DATA).items()}
+"""Every posed set of ../shared/data (a folder with a ground-truth transforms.json), discovered."""
+ALIASES = {
+    "herzjesu": "strecha_herz_jesus_p25_x4",
+    "fountain": "strecha_fountain_p11_x4",
+    "entry": "strecha_entry_p10",
+    "tum": "tum_fr3_long_office",
+    "dtu": "dtu_scan65",
+    "lego": "nerf_synthetic_lego",
+    "kitti": "kitti_short_straight",
+    "rpy": "tum_fr1_rpy",
 }
-
-
-CALIBRATED = {"dtu", "herzjesu", "fountain", "entry"}  # ground truth from calibration (data README)
+"""Short names accepted by --sets."""
+CALIBRATED_PREFIXES = ("dtu_", "strecha_")
+"""Sets whose ground truth is a calibration, not SfM (data README): DTU's robot arm, Strecha's."""
 
 
 def _stats(pred: np.ndarray, gt: np.ndarray) -> tuple[float, float]:
@@ -196,7 +200,7 @@ def real(name: str, folder: str, size: int) -> None:
           f"{t_dense:.1f} s ({t_dense / max(n, 1):.2f} s/frame, ratio dense/sparse {t_dense / t_sparse:.2f}); "
           f"no depth: {len(dense.skipped)}", flush=True)
     gt_file = DATA / folder.split("/")[0] / "transforms.json"
-    if name in CALIBRATED and gt_file.is_file():  # calibrated cameras, not SfM
+    if name.startswith(CALIBRATED_PREFIXES) and gt_file.is_file():  # calibrated cameras, not SfM
         from glob3r_ns.evaluation.ground_truth import load_transforms_json
 
         print(f"{'':9s} {gt_surface(res, dense, load_transforms_json(gt_file))}", flush=True)
@@ -218,11 +222,11 @@ def main() -> None:
     print(f"torch threads {torch.get_num_threads()}, OpenCV threads {cv2.getNumThreads()}, device cpu")
     if not args.no_synthetic:
         synthetic(320)
-    for name in args.sets:
-        if (DATA / SETS[name]).is_dir():
+    for name in (ALIASES.get(n, n) for n in args.sets):
+        if name in SETS and (DATA / SETS[name]).is_dir():
             real(name, SETS[name], args.size)
         else:
-            print(f"{name}: {DATA / SETS[name]} missing, skipped")
+            print(f"{name}: not a posed set under {DATA}, skipped")
 
 
 if __name__ == "__main__":
