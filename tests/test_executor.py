@@ -165,14 +165,20 @@ def test_ray_task_error_names_the_item(ray_executor):
         ray_executor.map(_fail_on_three, [1, 2, 3], describe=lambda x: f"item {x} (window 7)")
 
 
-def test_ray_pipeline_equals_local_on_the_synthetic_orbit(ray_executor, orbit):
-    cfg = PipelineConfig(mvs=MVSConfig(num_planes=16))  # a coarse sweep keeps the test short
-    images = load_images(orbit, cfg)
+def _local_and_ray(folder, cfg: PipelineConfig, ray_executor, label: str):
+    """The same images reconstructed with the local executor and with Ray; poses equal to 1e-6."""
+    images = load_images(folder, cfg)
     local = run_pipeline(images, cfg)
     remote = run_pipeline(images, cfg, executor=ray_executor)
     diff = _max_pose_difference(local, remote)
-    print(f"synthetic orbit: max |pose local - pose ray| = {diff:.3g}")
+    print(f"{label}: max |pose local - pose ray| = {diff:.3g}")
     assert diff <= 1e-6
+    return local, remote
+
+
+def test_ray_pipeline_equals_local_on_the_synthetic_orbit(ray_executor, orbit):
+    cfg = PipelineConfig(mvs=MVSConfig(num_planes=16))  # a coarse sweep keeps the test short
+    local, remote = _local_and_ray(orbit, cfg, ray_executor, "synthetic orbit")
     dl, dr = local.reconstruction.dense, remote.reconstruction.dense
     assert sorted(dl.depth) == sorted(dr.depth) and dl.depth
     for i in dl.depth:  # dense depth per frame through the same executor
@@ -184,13 +190,7 @@ def test_ray_pipeline_equals_local_on_strecha_entry(ray_executor):
     folder = DATA / "strecha_entry_p10" / "images"
     if not folder.is_dir():
         pytest.skip("../shared/data/strecha_entry_p10 not present")
-    cfg = replace(PipelineConfig(), depth=False)
-    images = load_images(folder, cfg)
-    local = run_pipeline(images, cfg)
-    remote = run_pipeline(images, cfg, executor=ray_executor)
-    diff = _max_pose_difference(local, remote)
-    print(f"strecha_entry_p10: max |pose local - pose ray| = {diff:.3g}")
-    assert diff <= 1e-6
+    _local_and_ray(folder, replace(PipelineConfig(), depth=False), ray_executor, "strecha_entry_p10")
 
 
 def test_a_killed_worker_is_retried_and_the_result_is_unchanged(ray_executor, orbit, tmp_path):
