@@ -243,21 +243,6 @@ subcommands:
                 (glob3r-ns reconstruct --images DIR --output OUT; see glob3r-ns reconstruct --help).
 """
 
-_RECONSTRUCT_FLAGS = (
-    "--images",
-    "--output",
-    "--verbose",
-    "--no-verbose",
-    "--min-registered-fraction",
-    "--rotation-only",
-    "--no-rotation-only",
-    "--executor",
-    "--ray-address",
-    "-h",
-    "--help",
-)
-_RECONSTRUCT_GROUPS = ("--pipeline.", "--synthetic.")
-
 
 def reconstruct_entrypoint(argv: Sequence[str] | None = None) -> None:
     """Console script ``glob3r-ns``."""
@@ -276,21 +261,12 @@ def reconstruct_entrypoint(argv: Sequence[str] | None = None) -> None:
             sys.stdout.write(snapshot)
             return EXIT_OK
         if "-h" not in rest and "--help" not in rest:
-            if snapshot is not None:
-                problem = _check_options(
-                    rest, snapshot, ("--pipeline.frontend.",), "glob3r-ns reconstruct --help"
-                )
-            else:
-                problem = next(
-                    (
-                        f"unknown option {arg.partition('=')[0]}; see glob3r-ns reconstruct --help"
-                        for arg in rest
-                        if arg.startswith("-")
-                        and arg.partition("=")[0].replace("_", "-") not in _RECONSTRUCT_FLAGS
-                        and not arg.partition("=")[0].replace("_", "-").startswith(_RECONSTRUCT_GROUPS)
-                    ),
-                    None,
-                )
+            # Without the snapshot (a broken install) tyro checks the options, after its imports.
+            problem = (
+                None
+                if snapshot is None
+                else _check_options(rest, snapshot, ("--pipeline.frontend.",), "glob3r-ns reconstruct --help")
+            )
             if problem is not None:
                 error(problem)
                 return EXIT_USAGE

@@ -256,13 +256,15 @@ def test_missing_ray_is_an_error_that_says_what_to_install(monkeypatch):
 
 def test_both_commands_take_the_executor_flags():
     import tyro
-    from glob3r_ns.scripts.cli import _RECONSTRUCT_FLAGS
+    from glob3r_ns.scripts import cli
     from glob3r_ns.scripts.process_data import ProcessGlob3r
     from glob3r_ns.scripts.reconstruct import Reconstruct
 
     rec = tyro.cli(Reconstruct, args=["--executor", "ray", "--ray-address", "auto"])
     assert (rec.executor, rec.ray_address) == ("ray", "auto")
-    assert {"--executor", "--ray-address"} <= set(_RECONSTRUCT_FLAGS)
+    # ... and the fast option check before torch knows them (from the kept --help text)
+    known = cli._snapshot_options(cli._help_snapshot("glob3r-ns-reconstruct.txt"))
+    assert {"--executor", "--ray-address"} <= set(known)
     rec = tyro.cli(Reconstruct, args=["--pipeline.executor", "ray", "--pipeline.ray-num-cpus", "2"])
     assert (rec.pipeline.executor, rec.pipeline.ray_num_cpus) == ("ray", 2)
     proc = tyro.cli(
