@@ -1,6 +1,7 @@
 """Executors: where the independent jobs of a stage run (DESIGN.md: "the executor seam").
 
-One small seam, ``Executor.map(fn, items) -> results in item order``, with two implementations:
+One small seam, ``Executor.map(fn, items) -> results in item order`` (and ``submit`` for one job
+whose outputs stay where they were made until read), with two implementations:
 
 - ``LocalExecutor`` runs ``fn`` on each item in this process, one after another (the default,
   and the plain reference path: the result of a stage never depends on which executor ran it).
@@ -17,6 +18,12 @@ zero-copy by every task on the node, never pickled again per task).
 Rules for ``fn`` and the items: ``fn`` is a module-level function (or a ``functools.partial`` of
 one) and a pure function of its item: any sampling is seeded from the item (per window, per
 pair), never from process state, so both executors give bit-identical results.
+
+``submit(fn, item, returns=k)`` starts one job and gives a handle per output (``fn`` returns a
+k-tuple when k > 1): ``handle.get()`` in the driver waits for that output; a handle passed inside
+another job's item is read by that job in its own process (with Ray: from the object store, never
+through the driver). A stage uses it for chained jobs whose intermediate data is large (the
+learned frontend's per-window features, read by the window's matching job).
 
 Faults: a task whose worker process dies is resubmitted by Ray (``max_retries``); an exception
 raised by ``fn`` is not retried and surfaces as ``TaskError`` naming the item (``describe``:
@@ -65,7 +72,12 @@ class ExecutorUnavailable(RuntimeError):
 
 
 class Shared(Protocol):
-    """A handle to a value shared by many jobs (``Executor.share``)."""
+    """A handle to a value shared by many jobs (``Executor.share``) or made by one (``submit``).
+
+    key: a text that names the value, the same in every process (for per-process caches)."""
+
+    @property
+    def key(self) -> str: ...
 
     def get(self) -> Any: ...
 
@@ -73,6 +85,10 @@ class Shared(Protocol):
 @dataclass(frozen=True)
 class _Value:
     value: Any
+
+    @property
+    def key(self) -> str:
+        return f"local-{id(self.value)}"
 
     def get(self) -> Any:
         return self.value
@@ -116,6 +132,19 @@ class Executor(Protocol):
         batch: items per task (None: the executor's choice)."""
         ...
 
+    def submit(
+        self,
+        fn: Callable[[Any], Any],
+        item: Any,
+        *,
+        describe: Callable[[Any], str] | None = None,
+        gpu: bool = False,
+        returns: int = 1,
+    ) -> list[Shared]:
+        """Start ``fn(item)``; one handle per output (``fn`` returns a ``returns``-tuple when
+        ``returns`` > 1). Errors surface when an output is read, naming the job."""
+        ...
+
     def close(self) -> None: ...
 
 
@@ -157,8 +186,18 @@ class LocalExecutor:
         self.stats.map_seconds += dt
         return out
 
+    def submit(self, fn, item, *, describe=None, gpu=False, returns=1) -> list[Shared]:
+        (out,) = self.map(fn, [item], describe=describe)  # run now: the reference path
+        return [_Value(out)] if returns == 1 else [_Value(v) for v in _outputs(out, returns)]
+
     def close(self) -> None:
         pass
+
+
+def _outputs(out: Any, returns: int) -> tuple:
+    if not isinstance(out, tuple) or len(out) != returns:
+        raise TypeError(f"a job submitted with returns={returns} must return a {returns}-tuple")
+    return out
 
 
 def _run_batch(fn, items: list, names: list[str]) -> tuple[list, float]:
@@ -171,6 +210,17 @@ def _run_batch(fn, items: list, names: list[str]) -> tuple[list, float]:
         except Exception as exc:
             raise TaskError(f"{name} failed: {type(exc).__name__}: {exc}") from exc
     return out, time.perf_counter() - t0
+
+
+def _run_one(fn, item, name: str, returns: int):
+    """Body of one submitted Ray task: its ``returns`` outputs, then the seconds inside ``fn``."""
+    t0 = time.perf_counter()
+    try:
+        out = fn(item)
+    except Exception as exc:
+        raise TaskError(f"{name} failed: {type(exc).__name__}: {exc}") from exc
+    seconds = time.perf_counter() - t0
+    return (out, seconds) if returns == 1 else (*_outputs(out, returns), seconds)
 
 
 def _warm_up() -> int:
@@ -196,10 +246,49 @@ def _import_ray():
 class _RayValue:
     ref: Any
 
+    @property
+    def key(self) -> str:
+        return self.ref.hex()
+
     def get(self) -> Any:
         import ray
 
         return ray.get(self.ref)
+
+
+@dataclass
+class _RayResult:
+    """An output of a submitted task; ``get`` names the job when it failed. In the driver, the
+    first read also counts the task's seconds in the executor's stats."""
+
+    ref: Any
+    name: str
+    timing: Any = None
+    stats: ExecutorStats | None = None
+
+    @property
+    def key(self) -> str:
+        return self.ref.hex()
+
+    def __getstate__(self) -> dict:  # a handle read inside another job carries no driver state
+        return {"ref": self.ref, "name": self.name, "timing": None, "stats": None}
+
+    def get(self) -> Any:
+        import ray
+
+        try:
+            value = ray.get(self.ref)
+        except ray.exceptions.RayTaskError as err:
+            cause = err.cause if isinstance(err.cause, Exception) else None
+            if isinstance(cause, TaskError):
+                raise TaskError(str(cause)) from err
+            raise TaskError(f"{self.name} failed: {err}") from err
+        except ray.exceptions.RayError as err:
+            raise TaskError(f"{self.name} failed: {err}") from err
+        if self.timing is not None and self.stats is not None:
+            self.stats.task_seconds += ray.get(self.timing)
+            self.timing = None
+        return value
 
 
 class RayExecutor:
@@ -242,6 +331,7 @@ class RayExecutor:
         self.min_batch = min_batch
         self.max_retries = max_retries
         self._remote = ray.remote(_run_batch)
+        self._remote_one = ray.remote(_run_one)
         resources = ray.cluster_resources()
         self.num_workers = max(int(resources.get("CPU", 1)), 1)
         self.num_gpus = int(resources.get("GPU", 0))
@@ -294,6 +384,19 @@ class RayExecutor:
             raise
         self.stats.map_seconds += time.perf_counter() - t0
         return results
+
+    def submit(self, fn, item, *, describe=None, gpu=False, returns=1) -> list[Shared]:
+        options: dict[str, Any] = {"max_retries": self.max_retries, "num_cpus": 1, "num_returns": returns + 1}
+        if gpu and self.num_gpus > 0:
+            options["num_gpus"] = 1
+        name = _describe(describe, item)
+        refs = self._remote_one.options(**options).remote(fn, item, name, returns)
+        self.stats.tasks += 1
+        self.stats.items += 1
+        return [
+            _RayResult(ref, name, refs[-1] if k == 0 else None, self.stats if k == 0 else None)
+            for k, ref in enumerate(refs[:-1])
+        ]
 
     def _get(self, ref, items: list, describe) -> tuple[list, float]:
         ray = self._ray

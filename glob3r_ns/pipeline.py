@@ -286,6 +286,21 @@ def _predict(frontend, images: ImageSet, window, keyframes: tuple[int, ...], cac
     return pred
 
 
+def _predict_windows(frontend, images: ImageSet, windows, cache: WindowCache | None):
+    """The predictions of ``windows`` in order, each given the keyframes of those before it: the
+    frontend's own ``predict_windows`` where it has one (a learned frontend keeps the next windows'
+    jobs running meanwhile), else ``_predict`` one window after another."""
+    many = getattr(frontend, "predict_windows", None)
+    if callable(many):
+        yield from many(images, windows, (), cache)
+        return
+    keyframes: tuple[int, ...] = ()
+    for window in windows:
+        pred = _predict(frontend, images, window, keyframes, cache)
+        keyframes = tuple(sorted(set(keyframes) | set(pred.keyframes)))
+        yield pred
+
+
 def _local_descriptors(frontend, images: ImageSet) -> list[np.ndarray]:
     """(K_i, 128) RootSIFT of every image for retrieval: the classical frontend's own features
     (computed once, reused by its windows), else a small extraction of our own."""
@@ -456,8 +471,7 @@ def _run_pipeline(images: ImageSet, config: PipelineConfig, progress, executor: 
     predictions: list[WindowPrediction] = []
     keyframes: tuple[int, ...] = ()
     with stages.stage(f"frontend ({frontend.name})", total=len(plan.windows)) as advance:
-        for window in plan.windows:
-            pred = _predict(frontend, images, window, keyframes, cache)
+        for pred in _predict_windows(frontend, images, plan.windows, cache):
             predictions.append(pred)
             keyframes = tuple(sorted(set(keyframes) | set(pred.keyframes)))
             advance()

@@ -7,6 +7,7 @@ installed (``pip install glob3r-ns[ray]``; ``make setup`` installs it).
 from __future__ import annotations
 
 import functools
+import itertools
 import os
 import signal
 import subprocess
@@ -222,6 +223,116 @@ def test_a_failed_job_names_window_and_images_and_the_rerun_resumes(ray_executor
     resumed = run_pipeline(images, cfg, executor=ray_executor)
     fresh = run_pipeline(images, replace(cfg, cache_dir=None))
     assert _max_pose_difference(resumed, fresh) == 0.0
+
+
+# ------------------------------------------------------------------------------ learned frontend
+
+
+def _tiny_pi3x(broken: bool = False):
+    import torch
+
+    from glob3r_ns.frontends.pi3x import Pi3XFrontendConfig
+    from glob3r_ns.models.matching_head import MatchingHead, MatchingHeadConfig
+    from glob3r_ns.models.pi3x import Pi3X, Pi3XConfig
+
+    torch.manual_seed(0)
+    backbone = (_BrokenPi3X if broken else Pi3X)(Pi3XConfig.tiny()).eval()
+    head = MatchingHead(MatchingHeadConfig.tiny()).eval()
+    cfg = Pi3XFrontendConfig(
+        device="cpu",
+        pixel_limit=56 * 42,
+        warp_confidence=0.0,
+        depth_confidence=0.0,
+        min_matches=1,
+        points_per_keyframe=32,
+        keyframe_threshold=0.9,
+    )
+    return backbone, head, cfg
+
+
+def _pi3x_images():
+    from glob3r_ns.types import ImageSet
+
+    n = 7
+    scene = render_scene(SyntheticConfig(num_images=n, width=84, height=63, supersample=1, arc_deg=20.0))
+    sizes = np.array([[84, 63]] * n)
+    return ImageSet(Path("."), scene.names, scene.images, sizes, np.ones(n), True, np.zeros(n, int))
+
+
+try:  # a backbone whose forward pass fails, for the error test (the model code needs torch)
+    from glob3r_ns.models.pi3x import Pi3X as _Pi3X
+
+    class _BrokenPi3X(_Pi3X):
+        def forward(self, x):
+            raise RuntimeError("injected backbone failure")
+except ImportError:  # pragma: no cover
+    _BrokenPi3X = None
+
+
+def _assert_same_predictions(a, b) -> None:
+    assert len(a) == len(b)
+    for pa, pb in zip(a, b, strict=True):
+        assert pa.window == pb.window and pa.keyframes == pb.keyframes
+        assert [(m.i, m.j) for m in pa.matches] == [(m.i, m.j) for m in pb.matches] and pa.matches
+        for ma, mb in zip(pa.matches, pb.matches, strict=True):
+            for field in ("kp_i", "kp_j", "uv_i", "uv_j", "confidence", "R_ji", "t_ji"):
+                assert np.array_equal(getattr(ma, field), getattr(mb, field)), field
+        for f in pa.priors:
+            assert np.array_equal(pa.priors[f].depth, pb.priors[f].depth)
+            assert np.array_equal(pa.priors[f].cam_from_world, pb.priors[f].cam_from_world)
+
+
+def test_learned_frontend_windows_on_ray_equal_the_reference_path(ray_executor, tmp_path):
+    """Pi3X windows as Ray jobs (forward passes of the next windows in flight, matching jobs
+    reading the features from the object store) give exactly the windows of the in-process
+    reference path, keyframes carried from window to window included; the window cache then
+    answers a rerun without a single job."""
+    import torch
+
+    from glob3r_ns.frontends.pi3x import Pi3XFrontend
+    from glob3r_ns.window_cache import WindowCache
+
+    backbone, head, cfg = _tiny_pi3x()
+    images = _pi3x_images()
+    windows = plan_windows(len(images), True, "sequential", 4, 2, 80).windows
+    assert len(windows) >= 3
+    reference = Pi3XFrontend(backbone, head, cfg)
+    local = []
+    keys: tuple[int, ...] = ()
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # as a Ray worker of one CPU: float32 sums in the same order
+    try:
+        for w in windows:  # one window after another, as the pipeline did before predict_windows
+            local.append(reference.predict(images, w, keys))
+            keys = tuple(sorted(set(keys) | set(local[-1].keyframes)))
+    finally:
+        torch.set_num_threads(threads)
+    assert any(set(p.keyframes) & set(q.keyframes) for p, q in itertools.pairwise(local))
+    remote_fe = Pi3XFrontend(backbone, head, cfg, executor=ray_executor)
+    tasks = ray_executor.stats.tasks
+    cache = WindowCache(tmp_path / "cache", images, remote_fe.name, cfg)
+    remote = list(remote_fe.predict_windows(images, windows, (), cache))
+    assert ray_executor.stats.tasks - tasks == 2 * len(windows)  # a forward and a matching job each
+    _assert_same_predictions(local, remote)
+    cache = WindowCache(tmp_path / "cache", images, remote_fe.name, cfg)
+    tasks = ray_executor.stats.tasks
+    again = list(remote_fe.predict_windows(images, windows, (), cache))
+    assert ray_executor.stats.tasks == tasks and cache.hits == [w.index for w in windows]
+    _assert_same_predictions(local, again)
+
+
+def test_a_failed_learned_frontend_job_names_its_window_and_images(ray_executor):
+    from glob3r_ns.frontends.pi3x import Pi3XFrontend
+
+    backbone, head, cfg = _tiny_pi3x(broken=True)
+    images = _pi3x_images()
+    windows = plan_windows(len(images), True, "sequential", 4, 2, 80).windows
+    fe = Pi3XFrontend(backbone, head, cfg, executor=ray_executor)
+    with pytest.raises(TaskError, match=r"Pi3X pass of window 0 \(frame_0000.*injected backbone failure"):
+        list(fe.predict_windows(images, windows))
+    with pytest.raises(RuntimeError, match="injected backbone failure") as err:  # the local path too
+        list(Pi3XFrontend(backbone, head, cfg, executor=LocalExecutor()).predict_windows(images, windows))
+    assert "Pi3X pass of window 0" in "".join(err.value.__notes__)
 
 
 # ------------------------------------------------------------------------------ without ray

@@ -24,8 +24,10 @@ are sampled and warped to every other frame of the window; matches with warp con
 from __future__ import annotations
 
 import logging
+from collections import deque
 from contextlib import nullcontext
 from dataclasses import dataclass, field
+from functools import partial
 from typing import Literal
 
 import cv2
@@ -33,9 +35,10 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from glob3r_ns.executor import Shared
 from glob3r_ns.frontends.classical import ClassicalFrontend, ClassicalFrontendConfig
 from glob3r_ns.models.checkpoint import PI3X_REPO, load_matching_head, load_pi3x
-from glob3r_ns.models.matching_head import MatchingHead
+from glob3r_ns.models.matching_head import MatchFeatures, MatchingHead
 from glob3r_ns.models.pi3x import Pi3X, Pi3XOutput
 from glob3r_ns.models.preprocess import images_to_tensor, target_size
 from glob3r_ns.types import FramePrior, ImageSet, PairMatches, Window, WindowPrediction
@@ -193,11 +196,12 @@ def coverage(geo: WindowGeometry, n: int, keys: list[int], stride: int, conf_min
     return float(seen.mean())
 
 
-def _priors(geo: WindowGeometry, images: ImageSet) -> dict[int, FramePrior]:
+def _priors(geo: WindowGeometry, sizes: dict[int, tuple[int, int]]) -> dict[int, FramePrior]:
+    """Per-frame priors at working resolution (``sizes``: frame -> (W, H))."""
     w_m, h_m = geo.size
     priors = {}
     for n, f in enumerate(geo.frames):
-        W, H = images.size(f)
+        W, H = sizes[f]
         S = np.diag([W / w_m, H / h_m, 1.0])
         depth = cv2.resize(geo.depth[n], (W, H), interpolation=cv2.INTER_NEAREST)
         conf = cv2.resize(geo.confidence[n], (W, H), interpolation=cv2.INTER_LINEAR)
@@ -222,136 +226,411 @@ def _skew(t: np.ndarray) -> np.ndarray:
     return np.array([[0.0, -t[2], t[1]], [t[2], 0.0, -t[0]], [-t[1], t[0], 0.0]])
 
 
+# ---- the two steps of a window, as pure functions (run in this process or as executor jobs) ----
+def _forward(
+    backbone: Pi3X,
+    head: MatchingHead | None,
+    config: Pi3XFrontendConfig,
+    device: torch.device,
+    arrays: list[np.ndarray],
+    frames: tuple[int, ...],
+) -> tuple[WindowGeometry, MatchFeatures | None]:
+    """Step 1 of a window (independent of the other windows): one Pi3X pass on the window's
+    images (working resolution, HxWx3 uint8) -> its geometry, and the matching head's per-frame
+    features (None without a head)."""
+    H0, W0 = arrays[0].shape[:2]
+    x = images_to_tensor(arrays, target_size(W0, H0, config.pixel_limit)).to(device)
+    with torch.no_grad(), _autocast(device, config.precision):
+        out = backbone(x[None])
+        geo = window_geometry(out, frames, config.depth_confidence)
+        feats = None if head is None else head.features(out.tokens, out.encoder_layers, x, out.grid)
+    return geo, feats
+
+
+def select_window_keyframes(
+    geo: WindowGeometry, config: Pi3XFrontendConfig, previous_keyframes: tuple[int, ...]
+) -> tuple[int, ...]:
+    """Keyframes of a window by the coverage rule (global indices, sorted); the only step that
+    depends on earlier windows (through ``previous_keyframes``), and a cheap one."""
+    c = config
+    local = {f: n for n, f in enumerate(geo.frames)}
+    overlap = geo.frames[len(geo.frames) // 2 :] if len(geo.frames) > 2 else ()
+    return select_keyframes(
+        geo.frames,
+        lambda f, keys: coverage(
+            geo,
+            local[f],
+            [local[k] for k in keys],
+            c.coverage_stride,
+            c.depth_confidence,
+            c.coverage_depth_tolerance,
+        ),
+        c.keyframe_threshold,
+        previous_keyframes,
+        overlap,
+    )
+
+
+def _sample(
+    config: Pi3XFrontendConfig, window_index: int, key: int, prior: FramePrior
+) -> tuple[np.ndarray, np.ndarray]:
+    """Pixel ids and centres (M, 2) of the track points of keyframe ``key`` (working resolution),
+    seeded by (seed, window, keyframe)."""
+    conf = prior.depth_confidence
+    _H, W = conf.shape
+    candidates = np.flatnonzero((conf > config.depth_confidence).ravel())
+    rng = np.random.default_rng([config.seed, window_index, key])
+    m = min(config.points_per_keyframe, candidates.size)
+    ids = np.sort(rng.choice(candidates, size=m, replace=False)) if m else candidates[:0]
+    uv = np.stack([ids % W + 0.5, ids // W + 0.5], axis=-1).astype(np.float64)
+    return ids.astype(np.int64), uv
+
+
+def _match(
+    head: MatchingHead,
+    config: Pi3XFrontendConfig,
+    device: torch.device,
+    window_index: int,
+    keyframes: tuple[int, ...],
+    geo: WindowGeometry,
+    feats: MatchFeatures,
+    sizes: dict[int, tuple[int, int]],
+) -> list[PairMatches]:
+    """Step 2 of a window: dense warps from each keyframe to every other window frame, turned
+    into matches (keyframe -> frame, metric relative poses from the window's geometry)."""
+    c = config
+    frames = geo.frames
+    priors = _priors(geo, sizes)
+    local = {f: n for n, f in enumerate(frames)}
+    pairs = [(k, f) for k in keyframes for f in frames if f != k]
+    samples = {k: _sample(c, window_index, k, priors[k]) for k in keyframes}
+    matches: list[PairMatches] = []
+    for start in range(0, len(pairs), c.pair_chunk):
+        chunk = pairs[start : start + c.pair_chunk]
+        ref = torch.tensor([local[k] for k, _ in chunk], device=device)
+        tgt = torch.tensor([local[f] for _, f in chunk], device=device)
+        with torch.no_grad(), _autocast(device, c.precision):
+            pred = head.match(feats, ref, tgt)
+        warp, conf = pred.warp.float(), pred.confidence.float()
+        for p, (k, f) in enumerate(chunk):
+            m = _pair(c, k, f, samples[k], warp[p], conf[p], geo, local, priors, sizes)
+            if m is not None:
+                matches.append(m)
+    return matches
+
+
+def _pair(config, k, f, sample, warp, conf, geo, local, priors, sizes) -> PairMatches | None:
+    kp_i, uv_i = sample
+    if kp_i.size == 0:
+        return None
+    Wi, Hi = sizes[k]
+    Wj, Hj = sizes[f]
+    q = torch.from_numpy(np.stack([uv_i[:, 0] * 2 / Wi - 1, uv_i[:, 1] * 2 / Hi - 1], -1)).float()
+    grid = q.to(warp.device)[None, None]  # (1, 1, M, 2)
+    wq = F.grid_sample(warp[None], grid, mode="bilinear", align_corners=False)[0, :, 0].T.cpu().numpy()
+    cq = F.grid_sample(conf[None], grid, mode="bilinear", align_corners=False)[0, 0, 0].cpu().numpy()
+    uv_j = np.stack([(wq[:, 0] + 1) * 0.5 * Wj, (wq[:, 1] + 1) * 0.5 * Hj], -1).astype(np.float64)
+    keep = (cq >= config.warp_confidence) & (uv_j[:, 0] >= 0) & (uv_j[:, 0] < Wj)
+    keep &= (uv_j[:, 1] >= 0) & (uv_j[:, 1] < Hj)
+    kp_j = np.floor(uv_j[:, 1]).astype(np.int64) * Wj + np.floor(uv_j[:, 0]).astype(np.int64)
+    idx = np.flatnonzero(keep)
+    # one observation per target pixel: keep the most confident
+    idx = idx[np.argsort(-cq[idx], kind="stable")]
+    _, first = np.unique(kp_j[idx], return_index=True)
+    idx = np.sort(idx[first])
+    if idx.size < config.min_matches:
+        return None
+    T = geo.cam_from_world[local[f]] @ np.linalg.inv(geo.cam_from_world[local[k]])
+    R, t = T[:3, :3].copy(), T[:3, 3].copy()
+    Ki, Kj = priors[k].K, priors[f].K
+    Fm = np.linalg.inv(Kj).T @ _skew(t) @ R @ np.linalg.inv(Ki)
+    return PairMatches(
+        i=k,
+        j=f,
+        kp_i=kp_i[idx],
+        kp_j=kp_j[idx],
+        uv_i=uv_i[idx],
+        uv_j=uv_j[idx],
+        confidence=cq[idx].astype(np.float64),
+        R_ji=R,
+        t_ji=t,
+        num_inliers=int(idx.size),
+        metric=True,
+        F=Fm / max(np.abs(Fm).max(), 1e-300),
+    )
+
+
+# ---- the same steps as executor jobs (module-level, so any process can run them) -------------
+_WORKER_MODELS: dict[str, tuple[Pi3X, MatchingHead | None, torch.device]] = {}
+
+
+def _worker_models(config: Pi3XFrontendConfig, models) -> tuple[Pi3X, MatchingHead | None, torch.device]:
+    """The shared (backbone, head) on this process's device, unpacked once per process (one model
+    kept: a new one replaces the old). ``config.device`` 'auto' is CUDA where the job got a GPU."""
+    key = models.key
+    if key not in _WORKER_MODELS:
+        _WORKER_MODELS.clear()
+        backbone, head = models.get()
+        device = _device(config.device)
+        _WORKER_MODELS[key] = (
+            backbone.to(device).eval(),
+            None if head is None else head.to(device).eval(),
+            device,
+        )
+    return _WORKER_MODELS[key]
+
+
+def _to(feats: MatchFeatures | None, device) -> MatchFeatures | None:
+    if feats is None:
+        return None
+    return MatchFeatures(
+        feats.z.to(device),
+        tuple(e.to(device) for e in feats.encoder),
+        tuple(t.to(device) for t in feats.fine),
+        feats.grid,
+        feats.image_size,
+    )
+
+
+def _forward_job(config: Pi3XFrontendConfig, models, item) -> tuple[WindowGeometry, MatchFeatures | None]:
+    """Step 1 as a job: item = (frames, image handles); the features come back on the CPU (they
+    stay in the executor's store for step 2 and never travel through the driver)."""
+    frames, handles = item
+    backbone, head, device = _worker_models(config, models)
+    geo, feats = _forward(backbone, head, config, device, [h.get() for h in handles], frames)
+    return geo, _to(feats, "cpu")
+
+
+def _match_job(config: Pi3XFrontendConfig, models, item) -> list[PairMatches]:
+    """Step 2 as a job: item = (window index, keyframes, sizes, geometry handle, features handle)."""
+    window_index, keyframes, sizes, geo, feats = item
+    _, head, device = _worker_models(config, models)
+    return _match(head, config, device, window_index, keyframes, geo.get(), _to(feats.get(), device), sizes)
+
+
 class Pi3XFrontend:
-    """Pi3X + Glob3R matching head: dense warps from each keyframe to every window frame."""
+    """Pi3X + Glob3R matching head: dense warps from each keyframe to every window frame.
+
+    A window is two steps: ``_forward`` (the Pi3X pass and the head's features: nearly all the
+    work, independent of the other windows) and ``_match`` (warps from the window's keyframes),
+    with the cheap keyframe choice between them, the only link to earlier windows. Without an
+    executor (or with the local one) both run here, one window after another (the reference
+    path). With a distributed one (``--executor ray``), ``predict_windows`` keeps the forward
+    steps of the next windows running as jobs (one GPU each where the cluster has GPUs) while
+    it chooses keyframes in window order and sends each window's matching step as a job that
+    reads the features from the executor's store; the models go into the store once.
+    """
 
     name = "pi3x"
 
     def __init__(
-        self, backbone: Pi3X, head: MatchingHead, config: Pi3XFrontendConfig = Pi3XFrontendConfig()
+        self,
+        backbone: Pi3X,
+        head: MatchingHead,
+        config: Pi3XFrontendConfig = Pi3XFrontendConfig(),
+        executor=None,
     ) -> None:
         if head.config.token_dim != 2 * backbone.config.decoder_dim:
             raise ValueError(
                 f"matching head expects {head.config.token_dim}-d tokens, Pi3X gives {2 * backbone.config.decoder_dim}"
             )
         self.config = config
-        self.device = _device(config.device)
-        self.backbone = backbone.to(self.device).eval()
-        self.head = head.to(self.device).eval()
+        self.executor = None if executor is None or getattr(executor, "kind", "") == "local" else executor
+        if self.executor is None:
+            self.device = _device(config.device)
+            self.backbone = backbone.to(self.device).eval()
+            self.head = head.to(self.device).eval()
+        else:  # the jobs hold the models, on their own devices
+            self._models = self.executor.share((backbone.cpu().eval(), head.cpu().eval()))
+            self._images: dict[int, object] = {}
 
-    def _run(self, images: ImageSet, frames: tuple[int, ...]) -> tuple[torch.Tensor, Pi3XOutput]:
-        W0, H0 = images.size(frames[0])
-        size = target_size(W0, H0, self.config.pixel_limit)
-        x = images_to_tensor([images.images[f] for f in frames], size).to(self.device)
-        with torch.no_grad(), _autocast(self.device, self.config.precision):
-            return x, self.backbone(x[None])
-
+    # ---- one window in this process (the reference path) ------------------------------------
     def keyframes(self, geo: WindowGeometry, previous_keyframes: tuple[int, ...]) -> tuple[int, ...]:
         """Keyframes of the window by the coverage rule (global indices, sorted)."""
-        c = self.config
-        local = {f: n for n, f in enumerate(geo.frames)}
-        overlap = geo.frames[len(geo.frames) // 2 :] if len(geo.frames) > 2 else ()
-        return select_keyframes(
-            geo.frames,
-            lambda f, keys: coverage(
-                geo,
-                local[f],
-                [local[k] for k in keys],
-                c.coverage_stride,
-                c.depth_confidence,
-                c.coverage_depth_tolerance,
-            ),
-            c.keyframe_threshold,
-            previous_keyframes,
-            overlap,
-        )
-
-    def _sample(self, window: Window, key: int, prior: FramePrior) -> tuple[np.ndarray, np.ndarray]:
-        """Pixel ids and centres (M, 2) of the track points of keyframe ``key`` (working resolution)."""
-        conf = prior.depth_confidence
-        _H, W = conf.shape
-        candidates = np.flatnonzero((conf > self.config.depth_confidence).ravel())
-        rng = np.random.default_rng([self.config.seed, window.index, key])
-        m = min(self.config.points_per_keyframe, candidates.size)
-        ids = np.sort(rng.choice(candidates, size=m, replace=False)) if m else candidates[:0]
-        uv = np.stack([ids % W + 0.5, ids // W + 0.5], axis=-1).astype(np.float64)
-        return ids.astype(np.int64), uv
+        return select_window_keyframes(geo, self.config, previous_keyframes)
 
     def predict(
         self, images: ImageSet, window: Window, previous_keyframes: tuple[int, ...] = ()
     ) -> WindowPrediction:
         """Keyframes, dense-warp matches (keyframe -> frame, metric relative poses) and priors."""
-        c = self.config
-        frames = _check_window(images, window)
-        x, out = self._run(images, frames)
-        geo = window_geometry(out, frames, c.depth_confidence)
-        priors = _priors(geo, images)
-        keyframes = self.keyframes(geo, previous_keyframes)
-        local = {f: n for n, f in enumerate(frames)}
-        with torch.no_grad(), _autocast(self.device, c.precision):
-            feats = self.head.features(out.tokens, out.encoder_layers, x, out.grid)
-        pairs = [(k, f) for k in keyframes for f in frames if f != k]
-        samples = {k: self._sample(window, k, priors[k]) for k in keyframes}
-        matches: list[PairMatches] = []
-        for start in range(0, len(pairs), c.pair_chunk):
-            chunk = pairs[start : start + c.pair_chunk]
-            ref = torch.tensor([local[k] for k, _ in chunk], device=self.device)
-            tgt = torch.tensor([local[f] for _, f in chunk], device=self.device)
-            with torch.no_grad(), _autocast(self.device, c.precision):
-                pred = self.head.match(feats, ref, tgt)
-            warp, conf = pred.warp.float(), pred.confidence.float()
-            for p, (k, f) in enumerate(chunk):
-                m = self._pair(images, k, f, samples[k], warp[p], conf[p], geo, local, priors)
-                if m is not None:
-                    matches.append(m)
-        logger.debug(
-            "window %d: %d keyframes, %d/%d pairs kept",
-            window.index,
-            len(keyframes),
-            len(matches),
-            len(pairs),
-        )
-        return WindowPrediction(window=window, keyframes=keyframes, matches=matches, priors=priors)
+        return next(iter(self.predict_windows(images, [window], previous_keyframes)))
 
-    def _pair(self, images, k, f, sample, warp, conf, geo, local, priors) -> PairMatches | None:
-        kp_i, uv_i = sample
-        if kp_i.size == 0:
-            return None
-        Wi, Hi = images.size(k)
-        Wj, Hj = images.size(f)
-        q = torch.from_numpy(np.stack([uv_i[:, 0] * 2 / Wi - 1, uv_i[:, 1] * 2 / Hi - 1], -1)).float()
-        grid = q.to(warp.device)[None, None]  # (1, 1, M, 2)
-        wq = F.grid_sample(warp[None], grid, mode="bilinear", align_corners=False)[0, :, 0].T.cpu().numpy()
-        cq = F.grid_sample(conf[None], grid, mode="bilinear", align_corners=False)[0, 0, 0].cpu().numpy()
-        uv_j = np.stack([(wq[:, 0] + 1) * 0.5 * Wj, (wq[:, 1] + 1) * 0.5 * Hj], -1).astype(np.float64)
-        keep = (cq >= self.config.warp_confidence) & (uv_j[:, 0] >= 0) & (uv_j[:, 0] < Wj)
-        keep &= (uv_j[:, 1] >= 0) & (uv_j[:, 1] < Hj)
-        kp_j = np.floor(uv_j[:, 1]).astype(np.int64) * Wj + np.floor(uv_j[:, 0]).astype(np.int64)
-        idx = np.flatnonzero(keep)
-        # one observation per target pixel: keep the most confident
-        idx = idx[np.argsort(-cq[idx], kind="stable")]
-        _, first = np.unique(kp_j[idx], return_index=True)
-        idx = np.sort(idx[first])
-        if idx.size < self.config.min_matches:
-            return None
-        T = geo.cam_from_world[local[f]] @ np.linalg.inv(geo.cam_from_world[local[k]])
-        R, t = T[:3, :3].copy(), T[:3, 3].copy()
-        Ki, Kj = priors[k].K, priors[f].K
-        Fm = np.linalg.inv(Kj).T @ _skew(t) @ R @ np.linalg.inv(Ki)
-        return PairMatches(
-            i=k,
-            j=f,
-            kp_i=kp_i[idx],
-            kp_j=kp_j[idx],
-            uv_i=uv_i[idx],
-            uv_j=uv_j[idx],
-            confidence=cq[idx].astype(np.float64),
-            R_ji=R,
-            t_ji=t,
-            num_inliers=int(idx.size),
-            metric=True,
-            F=Fm / max(np.abs(Fm).max(), 1e-300),
+    def predict_windows(
+        self, images: ImageSet, windows, previous_keyframes: tuple[int, ...] = (), cache=None
+    ):
+        """Predictions of ``windows`` in order (a generator), each window's keyframes chosen
+        given those of the windows before it, as ``predict`` one after another would.
+
+        cache: a ``WindowCache`` (or None): a window found there is read, not computed; a computed
+        one is stored there."""
+        frames_of = {w.index: _check_window(images, w) for w in windows}
+        keyframes = tuple(previous_keyframes)
+        todo = list(windows)
+        missed = None  # the window whose lookup below missed (not looked up twice)
+        # a resumed run: the cached windows first, before any job is started
+        while todo and cache is not None:
+            got = cache.load(todo[0], keyframes)
+            if got is None:
+                missed = todo[0].index
+                break
+            pred = got[0]
+            keyframes = tuple(sorted(set(keyframes) | set(pred.keyframes)))
+            todo.pop(0)
+            yield pred
+        steps = (
+            self._local_steps(images, frames_of)
+            if self.executor is None
+            else self._job_steps(images, frames_of, todo)
         )
+        # matching steps in flight, read in window order (none held back on the local path)
+        pending: deque[tuple[Window, tuple[int, ...], WindowGeometry | None, object]] = deque()
+        for window in todo:
+            got = None if cache is None or window.index == missed else cache.load(window, keyframes)
+            if got is not None:
+                steps.skip(window)
+                pending.append((window, keyframes, None, got[0]))
+                keyframes = tuple(sorted(set(keyframes) | set(got[0].keyframes)))
+            else:
+                geo = steps.geometry(window)
+                keys = select_window_keyframes(geo, self.config, keyframes)
+                pending.append((window, keyframes, geo, (keys, steps.matches(window, keys))))
+                keyframes = tuple(sorted(set(keyframes) | set(keys)))
+            while len(pending) > steps.depth:
+                yield self._finish(images, cache, *pending.popleft())
+        while pending:
+            yield self._finish(images, cache, *pending.popleft())
+
+    def _finish(self, images: ImageSet, cache, window, previous, geo, result) -> WindowPrediction:
+        if geo is None:  # read from the cache
+            return result
+        keys, job = result
+        matches = job.get()
+        pred = WindowPrediction(
+            window=window, keyframes=keys, matches=matches, priors=_priors(geo, _sizes(images, geo.frames))
+        )
+        logger.debug("window %d: %d keyframes, %d pairs kept", window.index, len(keys), len(matches))
+        if cache is not None:
+            cache.store(window, previous, pred, None)
+        return pred
+
+    def _local_steps(self, images: ImageSet, frames_of: dict[int, tuple[int, ...]]) -> _LocalSteps:
+        return _LocalSteps(self, images, frames_of)
+
+    def _job_steps(self, images: ImageSet, frames_of, todo) -> _JobSteps:
+        return _JobSteps(self, images, frames_of, todo)
+
+
+def _pass_name(images: ImageSet, window_index: int, frames: tuple[int, ...]) -> str:
+    names = ", ".join(images.names[f] for f in frames[:3]) + (", ..." if len(frames) > 3 else "")
+    return f"Pi3X pass of window {window_index} ({names})"
+
+
+def _sizes(images: ImageSet, frames) -> dict[int, tuple[int, int]]:
+    return {f: tuple(int(v) for v in images.size(f)) for f in frames}
+
+
+class _LocalSteps:
+    """Both steps of each window in this process, when asked (the reference path)."""
+
+    depth = 0  # windows whose matching is held back before the next one starts
+
+    def __init__(self, fe: Pi3XFrontend, images: ImageSet, frames_of) -> None:
+        self.fe, self.images, self.frames_of = fe, images, frames_of
+        self._current: tuple[int, WindowGeometry, MatchFeatures] | None = None
+
+    def skip(self, window: Window) -> None:
+        pass
+
+    def geometry(self, window: Window) -> WindowGeometry:
+        fe, frames = self.fe, self.frames_of[window.index]
+        try:
+            geo, feats = _forward(
+                fe.backbone, fe.head, fe.config, fe.device, [self.images.images[f] for f in frames], frames
+            )
+        except Exception as exc:
+            exc.add_note(f"while running the {_pass_name(self.images, window.index, frames)}")
+            raise
+        self._current = (window.index, geo, feats)
+        return geo
+
+    def matches(self, window: Window, keyframes: tuple[int, ...]) -> _Done:
+        index, geo, feats = self._current
+        assert index == window.index
+        self._current = None
+        fe = self.fe
+        return _Done(
+            _match(
+                fe.head, fe.config, fe.device, index, keyframes, geo, feats, _sizes(self.images, geo.frames)
+            )
+        )
+
+
+@dataclass(frozen=True)
+class _Done:
+    value: list[PairMatches]
+
+    def get(self) -> list[PairMatches]:
+        return self.value
+
+
+class _JobSteps:
+    """The steps as executor jobs: the forward steps of up to ``lookahead`` windows in flight
+    (two per worker), each matching step sent as soon as its keyframes are chosen, the results
+    read in window order."""
+
+    def __init__(self, fe: Pi3XFrontend, images: ImageSet, frames_of, todo: list[Window]) -> None:
+        self.fe, self.images, self.frames_of = fe, images, frames_of
+        ex = fe.executor
+        self.lookahead = max(2 * int(getattr(ex, "num_gpus", 0) or getattr(ex, "num_workers", 1)), 2)
+        self.depth = self.lookahead  # matching steps in flight before the oldest is read
+        self._queue = list(todo)
+        self._forward: dict[int, list] = {}  # window index -> [geometry handle, features handle]
+        self._pending: list[tuple[Window, object]] = []  # matching jobs in flight, in window order
+        self._fill()
+
+    def _image(self, f: int):
+        images = self.fe._images
+        if f not in images:  # each image into the executor's store once
+            images[f] = self.fe.executor.share(self.images.images[f])
+        return images[f]
+
+    def _fill(self) -> None:
+        fe = self.fe
+        while self._queue and len(self._forward) < self.lookahead:
+            window = self._queue.pop(0)
+            frames = self.frames_of[window.index]
+            name = _pass_name(self.images, window.index, frames)
+            self._forward[window.index] = fe.executor.submit(
+                partial(_forward_job, fe.config, fe._models),
+                (frames, [self._image(f) for f in frames]),
+                describe=lambda _item, n=name: n,
+                gpu=True,
+                returns=2,
+            )
+        # images no queued window needs leave the store (a submitted job keeps its own alive)
+        needed = {f for w in self._queue for f in self.frames_of[w.index]}
+        for f in [f for f in fe._images if f not in needed]:
+            del fe._images[f]
+
+    def skip(self, window: Window) -> None:
+        self._forward.pop(window.index, None)
+        self._fill()
+
+    def geometry(self, window: Window) -> WindowGeometry:
+        return self._forward[window.index][0].get()
+
+    def matches(self, window: Window, keyframes: tuple[int, ...]) -> Shared:
+        fe = self.fe
+        geo_h, feats_h = self._forward.pop(window.index)
+        frames = self.frames_of[window.index]
+        (job,) = fe.executor.submit(
+            partial(_match_job, fe.config, fe._models),
+            (window.index, keyframes, _sizes(self.images, frames), geo_h, feats_h),
+            describe=lambda _item, w=window.index: f"matching of window {w} (keyframes {list(keyframes)})",
+            gpu=True,
+        )
+        self._fill()  # the next forward steps start while this window is matched
+        return job
 
 
 class Pi3XClassicalFrontend:
@@ -379,7 +658,10 @@ class Pi3XClassicalFrontend:
         geo = window_geometry(out, frames, self.config.depth_confidence)
         tracks = self.classical.predict(images, window, previous_keyframes)
         return WindowPrediction(
-            window=window, keyframes=tracks.keyframes, matches=tracks.matches, priors=_priors(geo, images)
+            window=window,
+            keyframes=tracks.keyframes,
+            matches=tracks.matches,
+            priors=_priors(geo, _sizes(images, frames)),
         )
 
 
@@ -395,5 +677,5 @@ def make_pi3x_frontend(config: Pi3XFrontendConfig, executor=None) -> Pi3XFronten
     backbone = load_pi3x(config.pi3x_checkpoint, device, config.allow_download)
     if config.mode == "dense":
         head = load_matching_head(config.matching_checkpoint, device)
-        return Pi3XFrontend(backbone, head, config)
+        return Pi3XFrontend(backbone, head, config, executor)
     return Pi3XClassicalFrontend(backbone, ClassicalFrontend(config.classical, executor), config)
