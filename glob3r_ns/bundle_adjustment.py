@@ -303,6 +303,11 @@ def _pair_buckets(a: np.ndarray, b: np.ndarray, key: np.ndarray, N: int, pad: in
 _T_GATHER, _T_SCATTER, _T_FLOP, _T_CALL = 5e-9, 8e-9, 1.0 / 69e9, 1.5e-5
 _T_CHUNK, _T_ADD = 2e-5, 1e-9
 _DENSE_MAX = 2**25  # entries of the dense chunks' buffer, and of their products (256 MiB each in float64)
+# Memory of the per-pair assembly, in bytes: two observation indices per pair of observations of
+# a point (padded up to twice, ``_pair_buckets``) and a gathered (3, c) block of each side per
+# pair. It grows with the square of the track length: in a long sequence a point seen in 100
+# frames is 4950 pairs, so past this bound the dense chunks are used even where slower.
+_PAIRS_MAX_BYTES = 2**30
 
 
 def _greedy_chunks(
@@ -344,7 +349,9 @@ def _plan_dense_chunks(img: np.ndarray, pt: np.ndarray, N: int, c: int, extra: i
     with many long tracks (revisits, loops) those products alone held ~800 MB on a 238-image
     sequence. So each width is also tried with the points seen in more than ``width`` images
     chunked apart, greedily at width N (in practice one chunk of the images they see). Chunkings
-    whose buffer or products exceed ``_DENSE_MAX`` entries are not used."""
+    whose buffer or products exceed ``_DENSE_MAX`` entries are not used, and the per-pair path is
+    not used when its memory would exceed ``_PAIRS_MAX_BYTES`` (then wider bands, up to N / 2
+    images, are tried as well, and the smallest chunking is taken when none fits)."""
     O = img.shape[0]
     P = int(pt.max()) + 1
     by_pt = np.argsort(pt, kind="stable")  # by point, then image (observations are sorted by image)
@@ -360,14 +367,21 @@ def _plan_dense_chunks(img: np.ndarray, pt: np.ndarray, N: int, c: int, extra: i
     ]
     words = np.stack(words, 1).astype(np.uint64)  # (points, words)
     pairs = float((m * (m - 1) // 2).sum())
+    pair_bytes = 2.0 * pairs * 8 * (2 + 2 * 3 * c)
+    pairs_fit = pair_bytes <= _PAIRS_MAX_BYTES
     best_time = 1.3 * pairs * 6 * c * _T_GATHER + 3 * c * O * _T_GATHER + 3 * N * _T_CALL
-    best = None
+    if not pairs_fit:  # the per-pair path only as the last resort
+        best_time = np.inf
+    best, smallest = None, (np.inf, None)
     track = int(np.median(m))
     first, last, median = img_p[starts], np.maximum.reduceat(img_p, starts), img_p[starts + m // 2]
     # two orders: by (first, last) image suits bands of neighbouring views; by the median image
     # first, a point also seen from a few far views (wide-baseline or loop matches) still sits
     # beside the points of its neighbourhood
-    widths = sorted({min(N, int(f * track)) for f in (1.25, 1.5, 2, 3)} - {N})
+    widths = {min(N, int(f * track)) for f in (1.25, 1.5, 2, 3)}
+    if not pairs_fit:  # wider bands too: fewer chunks, whose products (columns squared) are fewer
+        widths |= {N // d for d in (2, 4, 8, 16, 32) if N // d > 3 * track}
+    widths = sorted(widths - {N})
 
     def ordered(sel: np.ndarray, sort_keys: tuple) -> tuple[np.ndarray, np.ndarray, list[int]]:
         """Points ``sel`` (indices into ``used``) in chunking order, the run length of each
@@ -411,11 +425,27 @@ def _plan_dense_chunks(img: np.ndarray, pt: np.ndarray, N: int, c: int, extra: i
         t = float((2.0 * cols**2 * 3 * K * frac).sum()) * _T_FLOP
         t += float((q * (q + 1) / 2).sum()) * _T_CHUNK + outputs * _T_ADD
         t += 3 * c * O * _T_SCATTER
-        if size <= _DENSE_MAX and outputs <= _DENSE_MAX and t < best_time:
-            best_time = t
-            best = np.zeros(P, np.int64)
+        fits = size <= _DENSE_MAX and outputs <= _DENSE_MAX
+        choose = fits and t < best_time
+        # without a fitting chunking and with the pairs too large: the smallest chunking
+        if choose or (not pairs_fit and best is None and size + 2 * outputs < smallest[0]):
+            chunks = np.zeros(P, np.int64)
             if cand is not None:
-                best[used[order]] = np.repeat(ids, runs)
+                chunks[used[order]] = np.repeat(ids, runs)
+            if choose:
+                best_time, best = t, chunks
+            else:
+                smallest = (size + 2 * outputs, chunks)
+    if best is None and not pairs_fit:
+        best = smallest[1]
+    log.debug(
+        "BA assembly of %d points, %d observations, %.3g observation pairs (~%.0f MB): %s",
+        used.shape[0],
+        O,
+        pairs,
+        pair_bytes / 2**20,
+        "per pair" if best is None else f"{best.max() + 1} dense chunks",
+    )
     return best
 
 

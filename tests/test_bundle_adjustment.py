@@ -625,3 +625,22 @@ def test_cuda_matches_cpu(scene):
     np.testing.assert_allclose(gpu.points, cpu.points, atol=1e-8 * scene.extent)
     np.testing.assert_allclose(gpu.poses.t, cpu.poses.t, atol=1e-8 * scene.extent)
     np.testing.assert_allclose(gpu.cameras.params, cpu.cameras.params, rtol=1e-9)
+
+
+def test_long_tracks_take_the_dense_assembly_when_the_pairs_do_not_fit(monkeypatch):
+    """The per-pair assembly grows with the square of the track length (a point seen in 100 frames
+    of a long sequence is 4950 pairs); past its memory bound the planner must choose dense
+    chunks, and the smallest chunking when none fits."""
+    sc = make_scene(24, 30, views_per_point=16, seed=4)
+    order = np.argsort(sc.tracks.image_ids, kind="stable")
+    img, pt = sc.tracks.image_ids[order], sc.tracks.point_ids[order]
+    m = np.bincount(pt)
+    pair_bytes = 2.0 * float((m * (m - 1) // 2).sum()) * 8 * (2 + 2 * 3 * 6)
+    monkeypatch.setattr(ba_module, "_DENSE_MAX", 0)  # no chunking fits the dense bound
+    assert ba_module._plan_dense_chunks(img, pt, 24, 6) is None  # the pairs do
+    monkeypatch.setattr(ba_module, "_PAIRS_MAX_BYTES", pair_bytes / 2)  # now they do not either
+    smallest = ba_module._plan_dense_chunks(img, pt, 24, 6)
+    assert smallest is not None and smallest.shape == (pt.max() + 1,)
+    monkeypatch.setattr(ba_module, "_DENSE_MAX", 2**25)
+    chunks = ba_module._plan_dense_chunks(img, pt, 24, 6)
+    assert chunks is not None  # the fastest chunking that fits
