@@ -238,16 +238,13 @@ def _tiny_pi3x(broken: bool = False):
     torch.manual_seed(0)
     backbone = (_BrokenPi3X if broken else Pi3X)(Pi3XConfig.tiny()).eval()
     head = MatchingHead(MatchingHeadConfig.tiny()).eval()
-    cfg = Pi3XFrontendConfig(
-        device="cpu",
-        pixel_limit=56 * 42,
-        warp_confidence=0.0,
-        depth_confidence=0.0,
-        min_matches=1,
-        points_per_keyframe=32,
-        keyframe_threshold=0.9,
+    # every pair and point kept (random weights), more keyframes than the default rule gives
+    loose = {"warp_confidence": 0.0, "depth_confidence": 0.0, "min_matches": 1, "keyframe_threshold": 0.9}
+    return (
+        backbone,
+        head,
+        Pi3XFrontendConfig(device="cpu", pixel_limit=56 * 42, points_per_keyframe=32, **loose),
     )
-    return backbone, head, cfg
 
 
 def _pi3x_images():
