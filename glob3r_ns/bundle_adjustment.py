@@ -302,7 +302,7 @@ def _pair_buckets(a: np.ndarray, b: np.ndarray, key: np.ndarray, N: int, pad: in
 # chunk's product added into the system. Only the choice between them depends on it, never the result.
 _T_GATHER, _T_SCATTER, _T_FLOP, _T_CALL = 5e-9, 8e-9, 1.0 / 69e9, 1.5e-5
 _T_CHUNK, _T_ADD = 2e-5, 1e-9
-_DENSE_MAX = 2**25  # entries of each dense chunk buffer (256 MiB in float64)
+_DENSE_MAX = 2**25  # entries of the dense chunks' buffer, and of their products (256 MiB each in float64)
 
 
 def _greedy_chunks(
@@ -328,7 +328,7 @@ def _greedy_chunks(
 
 def _plan_dense_chunks(img: np.ndarray, pt: np.ndarray, N: int, c: int, extra: int = 0) -> np.ndarray | None:
     """(P,) chunk of every point for the dense Schur assembly, or None when the per-pair products
-    are cheaper (by the cost model above).
+    are cheaper (by the cost model above) or no chunking fits the memory bound.
 
     img, pt: (O,) image and point of each observation, sorted by image. A chunk's dense matrix has
     3 rows per point and ``c`` columns per image that its points are seen in (plus ``extra``
@@ -337,7 +337,14 @@ def _plan_dense_chunks(img: np.ndarray, pt: np.ndarray, N: int, c: int, extra: i
     (first, last) or by (median, first, last) image and cut greedily whenever a chunk would span
     more than ``width`` images. Ordered images (each point seen by a few neighbouring views) give
     narrow chunks; one chunk with every image suits small problems. Tries widths of 1.25, 1.5, 2
-    and 3 track lengths and N."""
+    and 3 track lengths and N.
+
+    A point seen in more images than ``width`` would sit alone in a chunk as wide as its track,
+    whose product (and its entries in the system) is as large as that of a chunk of many points:
+    with many long tracks (revisits, loops) those products alone held ~800 MB on a 238-image
+    sequence. So each width is also tried with the points seen in more than ``width`` images
+    chunked apart, greedily at width N (in practice one chunk of the images they see). Chunkings
+    whose buffer or products exceed ``_DENSE_MAX`` entries are not used."""
     O = img.shape[0]
     P = int(pt.max()) + 1
     by_pt = np.argsort(pt, kind="stable")  # by point, then image (observations are sorted by image)
@@ -361,29 +368,50 @@ def _plan_dense_chunks(img: np.ndarray, pt: np.ndarray, N: int, c: int, extra: i
     # first, a point also seen from a few far views (wide-baseline or loop matches) still sits
     # beside the points of its neighbourhood
     widths = sorted({min(N, int(f * track)) for f in (1.25, 1.5, 2, 3)} - {N})
-    candidates = [(None, N)]  # one chunk of every image, then greedy chunks in two orders
-    for sort_keys in ((last, first), (last, first, median)):
-        order = np.lexsort((*words.T, *sort_keys))  # points with the same images become neighbours
-        wo = words[order]
+
+    def ordered(sel: np.ndarray, sort_keys: tuple) -> tuple[np.ndarray, np.ndarray, list[int]]:
+        """Points ``sel`` (indices into ``used``) in chunking order, the run length of each
+        distinct image mask along it and the masks as ints."""
+        order = sel[np.lexsort((*words[sel].T, *(k[sel] for k in sort_keys)))]
+        wo = words[order]  # points with the same images become neighbours
         new = np.r_[True, (wo[1:] != wo[:-1]).any(1)]
         masks = [int.from_bytes(row.tobytes(), "little") for row in wo[new]]
-        runs = np.diff(np.r_[np.flatnonzero(new), order.shape[0]])
-        candidates += [((order, runs, masks), width) for width in widths]
-    for cand, width in candidates:
+        return order, np.diff(np.r_[np.flatnonzero(new), order.shape[0]]), masks
+
+    everyone = np.arange(used.shape[0])
+    candidates: list = [None]  # one chunk of every image, then greedy chunks in two orders
+    for sort_keys in ((last, first), (last, first, median)):
+        whole = ordered(everyone, sort_keys)
+        for width in widths:
+            candidates.append([(whole, width)])
+            wide = m > width  # points seen in more images than a chunk may span
+            if wide.any() and not wide.all():
+                parts = (ordered(np.flatnonzero(~wide), sort_keys), ordered(np.flatnonzero(wide), sort_keys))
+                candidates.append([(parts[0], width), (parts[1], N)])
+    for cand in candidates:
         if cand is None:
             ids, w, K = np.zeros(1, np.int64), np.array([N]), np.array([used.shape[0]])
         else:
-            order, runs, masks = cand
-            ids, w, K = _greedy_chunks(masks, runs, width)
+            ids_, w_, K_, orders, runs_ = [], [], [], [], []
+            for (order, runs, masks), width in cand:
+                i, wq, Kq = _greedy_chunks(masks, runs, width)
+                ids_.append(i + sum(x.shape[0] for x in w_))
+                w_.append(wq)
+                K_.append(Kq)
+                orders.append(order)
+                runs_.append(runs)
+            ids, w, K = np.concatenate(ids_), np.concatenate(w_), np.concatenate(K_)
+            order, runs = np.concatenate(orders), np.concatenate(runs_)
         cols = w * c + extra
         size = int((3 * K * cols).sum())
         # split products (``_column_parts``): (q + 1) / (2 q) of the flops and outputs
         q = np.clip((w + extra // 6) // _SPLIT_BLOCKS, 1, 4) if c == 6 else np.ones_like(w)
         frac = (q + 1) / (2.0 * q)
+        outputs = float((cols**2 * frac).sum())
         t = float((2.0 * cols**2 * 3 * K * frac).sum()) * _T_FLOP
-        t += float((q * (q + 1) / 2).sum()) * _T_CHUNK + float((cols**2 * frac).sum()) * _T_ADD
+        t += float((q * (q + 1) / 2).sum()) * _T_CHUNK + outputs * _T_ADD
         t += 3 * c * O * _T_SCATTER
-        if size <= _DENSE_MAX and t < best_time:
+        if size <= _DENSE_MAX and outputs <= _DENSE_MAX and t < best_time:
             best_time = t
             best = np.zeros(P, np.int64)
             if cand is not None:

@@ -330,6 +330,47 @@ def test_schur_step_matches_dense_normal_equations(model, assembly, num_cameras,
     np.testing.assert_allclose(model_dec.item(), (b @ delta - 0.5 * delta @ Hu @ delta).item(), rtol=1e-8)
 
 
+def _chunk_products(img, pt, chunk, c, extra):
+    """Entries of the chunks' products (``_plan_dense_chunks``' cost model, split products aside)."""
+    N = int(img.max()) + 1
+    keys = np.unique(chunk[pt] * N + img)
+    widths = np.bincount(keys // N)
+    widths = widths[widths > 0]
+    return int(((widths * c + extra) ** 2).sum())
+
+
+def test_long_tracks_share_a_dense_chunk():
+    # a sequence whose revisits give many points seen in most images beside the short tracks of
+    # neighbouring views (tum_fr1_rpy: tracks up to 163 of 238 images): alone in its chunk, each
+    # long track's product is as large as a chunk of every image, and they held ~800 MB there
+    rng = np.random.default_rng(0)
+    N, short_per_image, num_long = 60, 40, 300
+    img_l, pt_l = [], []
+    p = 0
+    for i in range(N - 2):
+        for _ in range(short_per_image):
+            img_l += [i, i + 1, i + 2]
+            pt_l += [p] * 3
+            p += 1
+    long_ids = np.arange(p, p + num_long)
+    for q in long_ids:
+        seen = np.sort(rng.choice(N, size=int(rng.integers(20, 50)), replace=False))
+        img_l += seen.tolist()
+        pt_l += [int(q)] * seen.shape[0]
+    img, pt = np.array(img_l), np.array(pt_l)
+    order = np.lexsort((pt, img))
+    img, pt = img[order], pt[order]
+    c, extra = 6, 6  # one shared camera with a free focal and k1
+    chunk = ba_module._plan_dense_chunks(img, pt, N, c, extra)
+    assert chunk is not None
+    # the long tracks are chunked together, not one chunk each
+    assert np.unique(chunk[long_ids]).shape[0] <= 2
+    # so the products stay within a few full-width chunks' worth of entries
+    assert _chunk_products(img, pt, chunk, c, extra) <= 3 * (N * c + extra) ** 2
+    # and the short tracks still get narrow chunks (not one chunk of every image)
+    assert np.unique(chunk[: (N - 2) * short_per_image]).shape[0] > 10
+
+
 def test_robust_losses_match_definitions_and_derivatives():
     s = torch.tensor([0.0, 0.25, 1.0, 4.0, 100.0], dtype=torch.float64, requires_grad=True)
     a = 2.0
