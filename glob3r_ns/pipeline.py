@@ -42,6 +42,7 @@ from glob3r_ns.loops import LoopConfig, LoopReport, average_rotations_with_loops
 from glob3r_ns.mvs import MVSConfig
 from glob3r_ns.positioning import PositioningConfig, global_positioning
 from glob3r_ns.refinement import RefineConfig, RefineResult, refine
+from glob3r_ns.reregistration import ReregisterConfig, reregister
 from glob3r_ns.retrieval import (
     RetrievalConfig,
     calibrated_similarity,
@@ -137,6 +138,9 @@ class PipelineConfig:
     max_resident_images: int | None = 256
     """Sets of more images than this keep only the most recently used this many in memory at
     working resolution, the others in a temporary folder (``spill``); None: all in memory."""
+    reregistration: ReregisterConfig = field(default_factory=ReregisterConfig)
+    """Images left unregistered after refinement get a second chance by absolute pose against the
+    final tracks, checked like every image (``reregistration``)."""
     intrinsics_selection: IntrinsicsConfig = field(default_factory=IntrinsicsConfig)
     """Which estimated intrinsics the refinement frees (``intrinsics.select_intrinsics``) and the
     checks every camera and image must pass before a result is returned."""
@@ -358,6 +362,62 @@ def _unregister_unsupported(ref: RefineResult, images: ImageSet, config: Pipelin
     )
 
 
+def _partner_ranking(u: int, position: np.ndarray, sim: np.ndarray | None) -> list[int]:
+    """Images ranked as partners of ``u``: by global descriptor similarity (when retrieval ran),
+    then by distance in the window plan."""
+    ranked = [] if sim is None else [int(j) for j in np.argsort(-sim[u], kind="stable")]
+    ranked += [int(j) for j in np.argsort(np.abs(position - position[u]), kind="stable")]
+    return [j for j in dict.fromkeys(ranked) if j != u]
+
+
+def _reregister(
+    ref: RefineResult,
+    images: ImageSet,
+    frontend,
+    matches: list,
+    plan: WindowPlan,
+    descriptors: np.ndarray | None,
+    config: PipelineConfig,
+):
+    """``reregistration.reregister`` for the unregistered images: partners ranked by the pairs
+    they verified in the windows, then by global descriptor similarity (when retrieval ran), then
+    by distance in the window plan; correspondences from the frontend's pair verification when it
+    has one (the classical frontend: cached pairs cost nothing), else from the windows' matches."""
+    n = len(images)
+    position = plan_order(plan, n)
+    sim = similarity(descriptors) if descriptors is not None else None
+    known: dict[tuple[int, int], tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+    for m in matches:
+        known[(m.i, m.j)] = (m.uv_i, m.uv_j, m.confidence)
+        known[(m.j, m.i)] = (m.uv_j, m.uv_i, m.confidence)
+    candidates: dict[int, list[int]] = {}
+    for u in np.flatnonzero(~np.asarray(ref.poses.registered, bool)):
+        u = int(u)
+        ranked = [j for (a, j) in known if a == u] + _partner_ranking(u, position, sim)
+        candidates[u] = list(dict.fromkeys(j for j in ranked if j != u))
+    pair, features = getattr(frontend, "pair", None), getattr(frontend, "features", None)
+
+    def correspondences(u: int, j: int):
+        if callable(pair) and callable(features):
+            g = pair(images, u, j)
+            if g is None:
+                return None
+            iu, ij = (g.idx_i, g.idx_j) if g.i == u else (g.idx_j, g.idx_i)
+            return features(images, u).uv[iu], features(images, j).uv[ij], g.confidence
+        return known.get((u, j))
+
+    threshold = config.refinement.max_error_px[-1] if config.refinement.max_error_px else 2.0
+    return reregister(
+        ref,
+        images.camera_of_image,
+        candidates,
+        correspondences,
+        threshold,
+        config.reregistration,
+        config.intrinsics_selection,
+    )
+
+
 def _check_result(ref: RefineResult, images: ImageSet, config: PipelineConfig) -> None:
     """Raise ReconstructionError unless every registered camera is finite and plausible (a NaN or
     runaway camera is never returned as a success)."""
@@ -567,9 +627,14 @@ def _run_pipeline(images: ImageSet, config: PipelineConfig, progress, executor: 
                 )
         ref, lost = _unregister_unsupported(ref, images, config)
         warnings += [f"{images.names[i]} unregistered after refinement: {why}" for i, why in lost.items()]
-        for w in warnings:
-            logger.warning(w)
-        _check_result(ref, images, config)
+    if config.reregistration.enabled and not np.all(ref.poses.registered):
+        with stages.stage("re-registration"):
+            ref, found, failed = _reregister(ref, images, frontend, matches, plan, descriptors, config)
+        warnings += [f"{images.names[i]} re-registered by absolute pose: {why}" for i, why in found.items()]
+        warnings += [f"{images.names[i]} not registered: {why}" for i, why in failed.items()]
+    for w in warnings:
+        logger.warning(w)
+    _check_result(ref, images, config)
     priors: dict[int, FramePrior] = {}
     for p in predictions:
         priors.update({f: fp for f, fp in p.priors.items() if fp.depth is not None})
