@@ -117,7 +117,7 @@ def run_splatfacto(split_json: Path, args, seed: int) -> tuple[float, float, flo
     for mult, init in runs:
         cfg = splatfacto_config(split_json, depth_loss_mult=mult, steps=args.splat_steps,
                                 max_init_points=args.max_points, seed=seed)
-        cfg.pipeline.datamanager.dataparser.downscale_factor = args.downscale
+        cfg.pipeline.datamanager.dataparser.downscale_factor = args.splat_downscale
         cfg.pipeline.datamanager.dataparser.init_points = init
         run = train_splatfacto(cfg)
         psnr.append(float(np.mean(test_view_psnr(run.pipeline))))
@@ -133,7 +133,9 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, nargs="+", default=[0])
     parser.add_argument("--nerf-iters", type=int, default=600)
     parser.add_argument("--splat-steps", type=int, default=300)
-    parser.add_argument("--downscale", type=int, default=4, help="train on OUT/images_N")
+    parser.add_argument("--downscale", type=int, default=4, help="nerfacto trains on OUT/images_N")
+    parser.add_argument("--splat-downscale", type=int, default=8,
+                        help="splatfacto trains on OUT/images_N (the CPU reference rasteriser is slow)")
     parser.add_argument("--num-train", type=int, default=8)
     parser.add_argument("--nerf-depth-mult", type=float, default=None,
                         help="depth-nerfacto's depth_loss_mult (default: the method's)")
@@ -181,9 +183,10 @@ def main() -> None:
                     print(f"{out.name:28s} seed {seed} splatfacto: depth {a:6.2f}  plain {b:6.2f}  diff {a - b:+.2f} dB "
                           f"(dense seeds, no depth loss {c:6.2f}: depth loss alone {a - c:+.2f} dB) "
                           f"({time.perf_counter() - t0:.0f} s)", flush=True)
-    print(f"\n{args.num_train} train views, test [4::8], 1/{args.downscale} images, CPU, seeds {args.seeds}; "
-          f"nerfacto {args.nerf_iters} it (depth_loss_mult {args.nerf_depth_mult}), "
-          f"splatfacto {args.splat_steps} steps (depth_loss_mult {args.splat_depth_mult})")
+    print(f"\n{args.num_train} train views, test [4::8], CPU, seeds {args.seeds}; "
+          f"nerfacto 1/{args.downscale} images, {args.nerf_iters} it (depth_loss_mult {args.nerf_depth_mult}), "
+          f"splatfacto 1/{args.splat_downscale} images, {args.splat_steps} steps, <= {args.max_points} seed points "
+          f"(depth_loss_mult {args.splat_depth_mult})")
     for method in args.methods:
         diffs = []
         print(f"{method}: {'set':28s} {'depth':>7s} {'plain':>7s} {'diff':>7s}")

@@ -4,13 +4,15 @@
   safe offline: nerfacto builds torchmetrics' LPIPS, which downloads AlexNet weights when the
   model is built. When those weights are not already in torch's hub cache the LPIPS metric is
   reported as NaN (with a warning) instead of failing the run; PSNR and SSIM are unaffected.
-- ``glob3r-depth-nerfacto``: nerfstudio's ``depth-nerfacto`` the same way, with a dataset that
-  also sets depth pixels invalid where our confidence map is below ``--pipeline.datamanager.
-  dataparser.min-depth-confidence`` (0 by default: the export already dropped low-confidence
-  depth).
+- ``glob3r-depth-nerfacto``: ``glob3r-nerfacto`` plus nerfstudio depth-nerfacto's depth loss
+  (DS-NeRF by default) and its depth fields, on a dataset that also sets depth pixels invalid
+  where our confidence map is below ``--pipeline.datamanager.dataparser.min-depth-confidence``
+  (0 by default: the export already dropped low-confidence depth). Unlike nerfstudio's
+  ``depth-nerfacto``, whose model and optimisers differ from nerfacto's in more than the loss
+  (``_build_depth_nerfacto``), the two methods differ only by the depth supervision.
 
 Everything else (steps, optimisers, ray counts, the camera optimizer) is nerfstudio's own
-config, copied at registration time, so these methods follow nerfstudio's.
+nerfacto config, copied at registration time, so these methods follow nerfstudio's.
 
 The specifications build their configs lazily: nerfstudio loads our entry point while its own
 ``method_configs`` module is being imported, and importing that module from here at import time
@@ -31,7 +33,7 @@ import cv2
 import numpy as np
 import torch
 from glob3r_ns.dataparsers.glob3r_dataparser import Glob3rDataParserConfig
-from nerfstudio.data.datamanagers.base_datamanager import VanillaDataManager
+from nerfstudio.data.datamanagers.base_datamanager import VanillaDataManager, VanillaDataManagerConfig
 from nerfstudio.data.datasets.depth_dataset import DepthDataset
 from nerfstudio.engine.trainer import TrainerConfig
 from nerfstudio.models.depth_nerfacto import DepthNerfactoModel, DepthNerfactoModelConfig
@@ -168,13 +170,31 @@ def _build_nerfacto() -> TrainerConfig:
 
 
 def _build_depth_nerfacto() -> TrainerConfig:
+    """``glob3r-nerfacto`` plus nerfstudio depth-nerfacto's depth loss, and nothing else.
+
+    nerfstudio 1.1.5's ``depth-nerfacto`` is not nerfacto plus a loss: its model keeps
+    ``average_init_density`` 1.0 where nerfacto starts at 0.01, and its optimisers have no
+    learning-rate schedule. Those two alone moved test-view PSNR by more than the depth loss
+    did in our sparse-view benchmark, so here the depth method is built from nerfacto's config
+    (model, optimisers, ray counts) with depth-nerfacto's depth fields and its depth dataset
+    (single-process ``VanillaDataManager``, as nerfstudio's depth-nerfacto)."""
     from nerfstudio.configs.method_configs import method_configs
 
-    cfg = copy.deepcopy(method_configs["depth-nerfacto"])
+    cfg = copy.deepcopy(method_configs["nerfacto"])
+    depth = method_configs["depth-nerfacto"].pipeline.model
     cfg.method_name = "glob3r-depth-nerfacto"
-    cfg.pipeline.datamanager._target = VanillaDataManager[Glob3rDepthDataset]
-    cfg.pipeline.datamanager.dataparser = Glob3rDataParserConfig()
-    cfg.pipeline.model = _retyped(cfg.pipeline.model, OfflineDepthNerfactoModelConfig)
+    dm = cfg.pipeline.datamanager
+    cfg.pipeline.datamanager = VanillaDataManagerConfig(
+        _target=VanillaDataManager[Glob3rDepthDataset],
+        dataparser=Glob3rDataParserConfig(),
+        train_num_rays_per_batch=dm.train_num_rays_per_batch,
+        eval_num_rays_per_batch=dm.eval_num_rays_per_batch,
+    )
+    model = _retyped(cfg.pipeline.model, OfflineDepthNerfactoModelConfig)
+    for f in dataclasses.fields(DepthNerfactoModelConfig):
+        if f.init and f.name != "_target" and f.name not in {g.name for g in dataclasses.fields(NerfactoModelConfig)}:
+            setattr(model, f.name, copy.deepcopy(getattr(depth, f.name)))
+    cfg.pipeline.model = model
     return cfg
 
 

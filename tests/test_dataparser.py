@@ -249,3 +249,80 @@ def test_glob3r_method_configs_train(tmp_path):
     assert 0 < (depth > 0).sum() < (plain > 0).sum()
     losses = train_steps(tiny_nerfacto(glob3r_nerfacto.config, out), steps=2)
     assert "rgb_loss" in losses[0]
+
+
+def test_loaded_depth_is_the_sparse_points_depth_in_the_parsers_frame(tmp_path):
+    """Units: depth-nerfacto's depth (nerfstudio's DepthDataset on glob3r-data, after the parser
+    rotates, centres and rescales the poses) equals the z of our sparse points in the parser's
+    cameras at the pixels that observe them, and the distorted ray through such a pixel reaches
+    the point at that depth (the depth map is aligned with the distorted image's rays)."""
+    from glob3r_ns.configs.method_configs import Glob3rDepthDataset
+
+    recon, images = make_synthetic_scene(tmp_path / "in", num_images=6, num_points=80, with_depth=True)
+    # depth maps holding exactly each observed point's z at its pixel (0 elsewhere, and where
+    # two points share a pixel)
+    tr = recon.tracks
+    for i in list(recon.dense.depth):
+        d = np.zeros_like(recon.dense.depth[i])
+        hits = np.zeros(d.shape, dtype=int)
+        for k in np.flatnonzero(tr.image_ids == i):
+            X = recon.poses.R[i] @ recon.points[tr.point_ids[k]] + recon.poses.t[i]
+            u, v = (tr.uv[k] - 0.5).round().astype(int)  # the work pixel whose centre is nearest
+            if 0 <= v < d.shape[0] and 0 <= u < d.shape[1]:
+                d[v, u] = X[2]
+                hits[v, u] += 1
+        d[hits > 1] = 0.0
+        recon.dense.depth[i] = d
+        recon.dense.confidence[i] = (d > 0).astype(np.float32)
+    out = tmp_path / "out"
+    export_reconstruction(recon, images, out, num_downscales=1)
+    dp = Glob3rDataParserConfig(data=out, eval_mode="all").setup().get_dataparser_outputs("train")
+    assert abs(dp.dataparser_scale - 1.0) > 0.3  # a real rescale, which the depth must follow
+    dataset = Glob3rDepthDataset(dp)
+    D = dp.dataparser_transform.double().numpy()
+    full = FULL_SIZE[0] / recon.cameras.sizes[0][0]  # export pixels per work pixel
+    ratios, miss = [], []
+    for k, path in enumerate(dp.image_filenames):
+        i = images.names.index(path.name)
+        depth = dataset.get_metadata({"image_idx": k})["depth_image"][..., 0].numpy()
+        c2w = dp.cameras.camera_to_worlds[k].double().numpy()
+        pts = dp.dataparser_scale * (recon.points @ D[:, :3].T + D[:, 3])
+        obs = np.flatnonzero(tr.image_ids == i)
+        uv_full = tr.uv[obs] * full  # pixel centres (+0.5) at export resolution
+        # the export upsamples each work pixel to full x full pixels: sample their centres
+        u, v = ((tr.uv[obs] - 0.5).round() * full + full / 2).astype(int).T
+        X = pts[tr.point_ids[obs]]
+        z = -((X - c2w[:, 3]) @ c2w[:, :3])[:, 2]  # OpenGL camera looks down -z
+        ok = depth[v, u] > 0
+        ratios.append(depth[v[ok], u[ok]] / z[ok])
+        rays = dp.cameras.generate_rays(camera_indices=k, coords=torch.from_numpy(uv_full[ok][:, ::-1].copy()).float())
+        reach = rays.origins.numpy() + rays.directions.numpy() * (z[ok] * rays.metadata["directions_norm"].numpy()[:, 0])[:, None]
+        miss.append(np.linalg.norm(reach - X[ok], axis=1) / z[ok])
+    ratios, miss = np.concatenate(ratios), np.concatenate(miss)
+    assert ratios.size > 100
+    # PNG depth is rounded to 1/1000 export units before the parser's rescale
+    np.testing.assert_allclose(ratios, 1.0, atol=1e-3)
+    assert np.max(miss) < 1e-4
+
+
+@pytest.mark.slow  # imports nerfstudio's method configs
+def test_depth_nerfacto_is_nerfacto_plus_the_depth_loss():
+    """glob3r-depth-nerfacto and glob3r-nerfacto differ only by the depth supervision: the same
+    nerfacto model settings (nerfstudio's depth-nerfacto starts from average_init_density 1.0,
+    nerfacto from 0.01), the same optimisers and schedules, the same ray counts."""
+    import dataclasses
+
+    from glob3r_ns.configs.method_configs import glob3r_depth_nerfacto, glob3r_nerfacto
+    from nerfstudio.models.nerfacto import NerfactoModelConfig
+
+    depth, plain = glob3r_depth_nerfacto.config, glob3r_nerfacto.config
+    for f in dataclasses.fields(NerfactoModelConfig):
+        if f.name != "_target":
+            assert getattr(depth.pipeline.model, f.name) == getattr(plain.pipeline.model, f.name), f.name
+    assert depth.pipeline.model.average_init_density == 0.01
+    assert depth.pipeline.model.depth_loss_mult > 0
+    assert repr(depth.optimizers) == repr(plain.optimizers)
+    for key in ("train_num_rays_per_batch", "eval_num_rays_per_batch"):
+        assert getattr(depth.pipeline.datamanager, key) == getattr(plain.pipeline.datamanager, key)
+    for key in ("max_num_iterations", "mixed_precision", "steps_per_eval_batch"):
+        assert getattr(depth, key) == getattr(plain, key)
