@@ -1,18 +1,24 @@
 """Does our dense depth help training? Depth-supervised vs plain, sparse views (issue 12).
 
     .venv/bin/python benchmarks/bench_train_depth.py --data OUT1 OUT2 ... [--seeds 0 1]
-        [--nerf-iters 600] [--splat-steps 300] [--downscale 4] [--methods nerfacto splatfacto]
+        [--nerf-iters 600] [--splat-steps 300] [--downscale 4] [--splat-downscale 8]
+        [--methods nerfacto splatfacto] [--separate-effects]
 
 Each OUT is what ``ns-process-data glob3r --data IMAGES --output-dir OUT`` writes with dense
 depth on (our poses, our depth). Protocol (as ``bench_splat.py``): frames sorted by name, test
-views ``[4::8]``, 8 training views spread over the others, images at 1/``downscale``; CPU, tiny
+views ``[4::8]``, 8 training views spread over the others, nerfacto on images at
+1/``downscale``, splatfacto at 1/``splat-downscale`` (the CPU reference rasteriser); CPU, tiny
 settings; both sides of a pair use the same seed, the same iterations and the same settings:
 
-- nerfacto: ``glob3r-depth-nerfacto`` (nerfstudio's depth-nerfacto: DS-NeRF ray-termination
-  loss on our depth) vs ``glob3r-nerfacto``, both with the small model of ``PsnrConfig.tiny``.
+- nerfacto: ``glob3r-depth-nerfacto`` (``glob3r-nerfacto`` plus nerfstudio depth-nerfacto's
+  DS-NeRF ray-termination loss on our depth; nothing else differs, see
+  ``configs/method_configs.py``) vs ``glob3r-nerfacto``, both with the small model of
+  ``PsnrConfig.tiny``.
 - splatfacto: ``glob3r-splatfacto`` as shipped (seeded from ``dense_pc.ply``, confidence-weighted
   depth loss) vs plain splatfacto on the same data (seeded from ``sparse_pc.ply``, no depth loss);
   ``--separate-effects`` adds a third run (dense seeds, no depth loss) that separates the two.
+  Densification starts at splatfacto's step 500, so runs of fewer steps keep the seed count
+  (at most ``--max-points``, the same subset on every side).
 
 Printed per set and seed: mean test-view PSNR of each side and the difference; then the mean
 difference per set over seeds, the mean over sets and the worst set. Timings are not reported
@@ -94,6 +100,12 @@ def eval_psnr(pipeline) -> float:
     return float(np.mean(out))
 
 
+def final_losses(run, last: int = 50) -> str:
+    """The mean of each loss term over the last ``last`` steps, e.g. 'rgb_loss 0.021 depth_loss 0.004'."""
+    tail = run.losses[-last:]
+    return " ".join(f"{k} {np.mean([step[k] for step in tail]):.4g}" for k in tail[0]) if tail else ""
+
+
 def run_nerfacto(split_json: Path, args, seed: int) -> tuple[float, float]:
     from glob3r_ns.evaluation.splat import train_splatfacto  # nerfstudio's step in a plain loop
 
@@ -104,6 +116,7 @@ def run_nerfacto(split_json: Path, args, seed: int) -> tuple[float, float]:
             cfg.pipeline.model.depth_loss_mult = args.nerf_depth_mult
         run = train_splatfacto(cfg)
         psnr.append(eval_psnr(run.pipeline))
+        print(f"  nerfacto {'depth' if depth else 'plain'}: PSNR {psnr[-1]:.2f}; last losses {final_losses(run)}", flush=True)
     return psnr[0], psnr[1]
 
 
@@ -121,6 +134,8 @@ def run_splatfacto(split_json: Path, args, seed: int) -> tuple[float, float, flo
         cfg.pipeline.datamanager.dataparser.init_points = init
         run = train_splatfacto(cfg)
         psnr.append(float(np.mean(test_view_psnr(run.pipeline))))
+        print(f"  splatfacto {init} seeds, depth_loss_mult {mult}: PSNR {psnr[-1]:.2f}; "
+              f"{run.pipeline.model.num_points} Gaussians; last losses {final_losses(run)}", flush=True)
     return psnr[0], psnr[1], (psnr[2] if len(psnr) > 2 else float("nan"))
 
 
