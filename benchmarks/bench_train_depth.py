@@ -82,6 +82,46 @@ def nerfacto_config(split_json: Path, depth: bool, iters: int, seed: int, downsc
     return cfg
 
 
+def depth_units_check(out: Path, split_json: Path, downscale: int) -> dict[str, float]:
+    """The depth depth-nerfacto is supervised with, against our sparse points, in nerfstudio's frame.
+
+    For every training view: the points of ``OUT/sparse/0`` that it observes, moved by the
+    parser's ``dataparser_transform`` and ``dataparser_scale``, their z in the parser's camera,
+    and the depth nerfstudio's ``DepthDataset`` (``Glob3rDepthDataset``) loads at the observed
+    pixel. Returns the median of depth / z, the median |depth / z - 1|, the fraction within 2 %,
+    and the number of points compared (pixels with depth)."""
+    import pycolmap
+    from glob3r_ns.configs.method_configs import Glob3rDepthDataset
+    from glob3r_ns.dataparsers.glob3r_dataparser import Glob3rDataParserConfig
+
+    dpo = Glob3rDataParserConfig(data=split_json, downscale_factor=downscale, load_3D_points=False).setup()
+    dpo = dpo.get_dataparser_outputs("train")
+    dataset = Glob3rDepthDataset(dpo)
+    transform, scale = dpo.dataparser_transform.double().numpy(), dpo.dataparser_scale
+    rec = pycolmap.Reconstruction(str(out / "sparse" / "0"))
+    by_name = {im.name: im for im in rec.images.values()}
+    ratios = []
+    for k, path in enumerate(dpo.image_filenames):
+        depth = dataset.get_metadata({"image_idx": k})["depth_image"][..., 0].numpy()
+        c2w = dpo.cameras.camera_to_worlds[k].double().numpy()  # OpenGL axes: the camera looks down -z
+        obs = [p for p in by_name[path.name].points2D if p.has_point3D()]
+        if not obs:
+            continue
+        X = np.array([rec.points3D[p.point3D_id].xyz for p in obs]) @ transform[:, :3].T + transform[:, 3]
+        z = -((scale * X - c2w[:, 3]) @ c2w[:, :3])[:, 2]
+        uv = (np.array([p.xy for p in obs]) / downscale).astype(int)  # pixel centres at +0.5
+        inside = (uv[:, 0] < depth.shape[1]) & (uv[:, 1] < depth.shape[0]) & (uv.min(1) >= 0)
+        d = depth[uv[inside, 1], uv[inside, 0]]
+        ratios.append(d[d > 0] / z[inside][d > 0])
+    r = np.concatenate(ratios) if ratios else np.zeros(0)
+    return {
+        "median": float(np.median(r)) if r.size else float("nan"),
+        "abs_dev": float(np.median(np.abs(r - 1))) if r.size else float("nan"),
+        "within_2pct": float(np.mean(np.abs(r - 1) < 0.02)) if r.size else float("nan"),
+        "count": int(r.size),
+    }
+
+
 def eval_psnr(pipeline) -> float:
     """Mean PSNR over the pipeline's eval (test) images, rendered whole, as ns-eval scores."""
     import torch
@@ -158,6 +198,8 @@ def main() -> None:
                         help="glob3r-splatfacto's depth_loss_mult (default: the method's)")
     parser.add_argument("--max-points", type=int, default=3000, help="seed points kept (both sides)")
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--units-only", action="store_true",
+                        help="only check the depth's units against the sparse points (no training)")
     parser.add_argument("--separate-effects", action="store_true",
                         help="splatfacto: also train dense seeds without the depth loss (seeding vs loss)")
     args = parser.parse_args()
@@ -184,6 +226,12 @@ def main() -> None:
         for out in args.data:
             split_json, _source = prepare(out, Path(tmp) / f"work_{out.name}", args.downscale, args.num_train, False)
             res = rows.setdefault(out.name, {"nerfacto": [], "splatfacto": []})
+            units = depth_units_check(out, split_json, args.downscale)
+            print(f"{out.name:28s} depth / sparse-point z in nerfstudio's frame (train views, 1/{args.downscale}): "
+                  f"median {units['median']:.4f}, |ratio - 1| median {units['abs_dev']:.4f}, "
+                  f"within 2 % {units['within_2pct']:.2f} ({units['count']} points)", flush=True)
+            if args.units_only:
+                continue
             for seed in args.seeds:
                 if "nerfacto" in args.methods:
                     t0 = time.perf_counter()
@@ -198,6 +246,8 @@ def main() -> None:
                     print(f"{out.name:28s} seed {seed} splatfacto: depth {a:6.2f}  plain {b:6.2f}  diff {a - b:+.2f} dB "
                           f"(dense seeds, no depth loss {c:6.2f}: depth loss alone {a - c:+.2f} dB) "
                           f"({time.perf_counter() - t0:.0f} s)", flush=True)
+    if args.units_only:
+        return
     print(f"\n{args.num_train} train views, test [4::8], CPU, seeds {args.seeds}; "
           f"nerfacto 1/{args.downscale} images, {args.nerf_iters} it (depth_loss_mult {args.nerf_depth_mult}), "
           f"splatfacto 1/{args.splat_downscale} images, {args.splat_steps} steps, <= {args.max_points} seed points "
