@@ -1,18 +1,24 @@
 """Does our dense depth help training? Depth-supervised vs plain, sparse views (issue 12).
 
     .venv/bin/python benchmarks/bench_train_depth.py --data OUT1 OUT2 ... [--seeds 0 1]
-        [--nerf-iters 600] [--splat-steps 300] [--downscale 4] [--methods nerfacto splatfacto]
+        [--nerf-iters 600] [--splat-steps 300] [--downscale 4] [--splat-downscale 8]
+        [--methods nerfacto splatfacto] [--separate-effects]
 
 Each OUT is what ``ns-process-data glob3r --data IMAGES --output-dir OUT`` writes with dense
 depth on (our poses, our depth). Protocol (as ``bench_splat.py``): frames sorted by name, test
-views ``[4::8]``, 8 training views spread over the others, images at 1/``downscale``; CPU, tiny
+views ``[4::8]``, 8 training views spread over the others, nerfacto on images at
+1/``downscale``, splatfacto at 1/``splat-downscale`` (the CPU reference rasteriser); CPU, tiny
 settings; both sides of a pair use the same seed, the same iterations and the same settings:
 
-- nerfacto: ``glob3r-depth-nerfacto`` (nerfstudio's depth-nerfacto: DS-NeRF ray-termination
-  loss on our depth) vs ``glob3r-nerfacto``, both with the small model of ``PsnrConfig.tiny``.
+- nerfacto: ``glob3r-depth-nerfacto`` (``glob3r-nerfacto`` plus nerfstudio depth-nerfacto's
+  DS-NeRF ray-termination loss on our depth; nothing else differs, see
+  ``configs/method_configs.py``) vs ``glob3r-nerfacto``, both with the small model of
+  ``PsnrConfig.tiny``.
 - splatfacto: ``glob3r-splatfacto`` as shipped (seeded from ``dense_pc.ply``, confidence-weighted
   depth loss) vs plain splatfacto on the same data (seeded from ``sparse_pc.ply``, no depth loss);
   ``--separate-effects`` adds a third run (dense seeds, no depth loss) that separates the two.
+  Densification starts at splatfacto's step 500, so runs of fewer steps keep the seed count
+  (at most ``--max-points``, the same subset on every side).
 
 Printed per set and seed: mean test-view PSNR of each side and the difference; then the mean
 difference per set over seeds, the mean over sets and the worst set. Timings are not reported
@@ -76,6 +82,46 @@ def nerfacto_config(split_json: Path, depth: bool, iters: int, seed: int, downsc
     return cfg
 
 
+def depth_units_check(out: Path, split_json: Path, downscale: int) -> dict[str, float]:
+    """The depth depth-nerfacto is supervised with, against our sparse points, in nerfstudio's frame.
+
+    For every training view: the points of ``OUT/sparse/0`` that it observes, moved by the
+    parser's ``dataparser_transform`` and ``dataparser_scale``, their z in the parser's camera,
+    and the depth nerfstudio's ``DepthDataset`` (``Glob3rDepthDataset``) loads at the observed
+    pixel. Returns the median of depth / z, the median |depth / z - 1|, the fraction within 2 %,
+    and the number of points compared (pixels with depth)."""
+    import pycolmap
+    from glob3r_ns.configs.method_configs import Glob3rDepthDataset
+    from glob3r_ns.dataparsers.glob3r_dataparser import Glob3rDataParserConfig
+
+    dpo = Glob3rDataParserConfig(data=split_json, downscale_factor=downscale, load_3D_points=False).setup()
+    dpo = dpo.get_dataparser_outputs("train")
+    dataset = Glob3rDepthDataset(dpo)
+    transform, scale = dpo.dataparser_transform.double().numpy(), dpo.dataparser_scale
+    rec = pycolmap.Reconstruction(str(out / "sparse" / "0"))
+    by_name = {im.name: im for im in rec.images.values()}
+    ratios = []
+    for k, path in enumerate(dpo.image_filenames):
+        depth = dataset.get_metadata({"image_idx": k})["depth_image"][..., 0].numpy()
+        c2w = dpo.cameras.camera_to_worlds[k].double().numpy()  # OpenGL axes: the camera looks down -z
+        obs = [p for p in by_name[path.name].points2D if p.has_point3D()]
+        if not obs:
+            continue
+        X = np.array([rec.points3D[p.point3D_id].xyz for p in obs]) @ transform[:, :3].T + transform[:, 3]
+        z = -((scale * X - c2w[:, 3]) @ c2w[:, :3])[:, 2]
+        uv = (np.array([p.xy for p in obs]) / downscale).astype(int)  # pixel centres at +0.5
+        inside = (uv[:, 0] < depth.shape[1]) & (uv[:, 1] < depth.shape[0]) & (uv.min(1) >= 0)
+        d = depth[uv[inside, 1], uv[inside, 0]]
+        ratios.append(d[d > 0] / z[inside][d > 0])
+    r = np.concatenate(ratios) if ratios else np.zeros(0)
+    return {
+        "median": float(np.median(r)) if r.size else float("nan"),
+        "abs_dev": float(np.median(np.abs(r - 1))) if r.size else float("nan"),
+        "within_2pct": float(np.mean(np.abs(r - 1) < 0.02)) if r.size else float("nan"),
+        "count": int(r.size),
+    }
+
+
 def eval_psnr(pipeline) -> float:
     """Mean PSNR over the pipeline's eval (test) images, rendered whole, as ns-eval scores."""
     import torch
@@ -94,6 +140,12 @@ def eval_psnr(pipeline) -> float:
     return float(np.mean(out))
 
 
+def final_losses(run, last: int = 50) -> str:
+    """The mean of each loss term over the last ``last`` steps, e.g. 'rgb_loss 0.021 depth_loss 0.004'."""
+    tail = run.losses[-last:]
+    return " ".join(f"{k} {np.mean([step[k] for step in tail]):.4g}" for k in tail[0]) if tail else ""
+
+
 def run_nerfacto(split_json: Path, args, seed: int) -> tuple[float, float]:
     from glob3r_ns.evaluation.splat import train_splatfacto  # nerfstudio's step in a plain loop
 
@@ -104,6 +156,7 @@ def run_nerfacto(split_json: Path, args, seed: int) -> tuple[float, float]:
             cfg.pipeline.model.depth_loss_mult = args.nerf_depth_mult
         run = train_splatfacto(cfg)
         psnr.append(eval_psnr(run.pipeline))
+        print(f"  nerfacto {'depth' if depth else 'plain'}: PSNR {psnr[-1]:.2f}; last losses {final_losses(run)}", flush=True)
     return psnr[0], psnr[1]
 
 
@@ -117,10 +170,12 @@ def run_splatfacto(split_json: Path, args, seed: int) -> tuple[float, float, flo
     for mult, init in runs:
         cfg = splatfacto_config(split_json, depth_loss_mult=mult, steps=args.splat_steps,
                                 max_init_points=args.max_points, seed=seed)
-        cfg.pipeline.datamanager.dataparser.downscale_factor = args.downscale
+        cfg.pipeline.datamanager.dataparser.downscale_factor = args.splat_downscale
         cfg.pipeline.datamanager.dataparser.init_points = init
         run = train_splatfacto(cfg)
         psnr.append(float(np.mean(test_view_psnr(run.pipeline))))
+        print(f"  splatfacto {init} seeds, depth_loss_mult {mult}: PSNR {psnr[-1]:.2f}; "
+              f"{run.pipeline.model.num_points} Gaussians; last losses {final_losses(run)}", flush=True)
     return psnr[0], psnr[1], (psnr[2] if len(psnr) > 2 else float("nan"))
 
 
@@ -133,7 +188,9 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, nargs="+", default=[0])
     parser.add_argument("--nerf-iters", type=int, default=600)
     parser.add_argument("--splat-steps", type=int, default=300)
-    parser.add_argument("--downscale", type=int, default=4, help="train on OUT/images_N")
+    parser.add_argument("--downscale", type=int, default=4, help="nerfacto trains on OUT/images_N")
+    parser.add_argument("--splat-downscale", type=int, default=8,
+                        help="splatfacto trains on OUT/images_N (the CPU reference rasteriser is slow)")
     parser.add_argument("--num-train", type=int, default=8)
     parser.add_argument("--nerf-depth-mult", type=float, default=None,
                         help="depth-nerfacto's depth_loss_mult (default: the method's)")
@@ -141,6 +198,8 @@ def main() -> None:
                         help="glob3r-splatfacto's depth_loss_mult (default: the method's)")
     parser.add_argument("--max-points", type=int, default=3000, help="seed points kept (both sides)")
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--units-only", action="store_true",
+                        help="only check the depth's units against the sparse points (no training)")
     parser.add_argument("--separate-effects", action="store_true",
                         help="splatfacto: also train dense seeds without the depth loss (seeding vs loss)")
     args = parser.parse_args()
@@ -167,6 +226,12 @@ def main() -> None:
         for out in args.data:
             split_json, _source = prepare(out, Path(tmp) / f"work_{out.name}", args.downscale, args.num_train, False)
             res = rows.setdefault(out.name, {"nerfacto": [], "splatfacto": []})
+            units = depth_units_check(out, split_json, args.downscale)
+            print(f"{out.name:28s} depth / sparse-point z in nerfstudio's frame (train views, 1/{args.downscale}): "
+                  f"median {units['median']:.4f}, |ratio - 1| median {units['abs_dev']:.4f}, "
+                  f"within 2 % {units['within_2pct']:.2f} ({units['count']} points)", flush=True)
+            if args.units_only:
+                continue
             for seed in args.seeds:
                 if "nerfacto" in args.methods:
                     t0 = time.perf_counter()
@@ -181,9 +246,12 @@ def main() -> None:
                     print(f"{out.name:28s} seed {seed} splatfacto: depth {a:6.2f}  plain {b:6.2f}  diff {a - b:+.2f} dB "
                           f"(dense seeds, no depth loss {c:6.2f}: depth loss alone {a - c:+.2f} dB) "
                           f"({time.perf_counter() - t0:.0f} s)", flush=True)
-    print(f"\n{args.num_train} train views, test [4::8], 1/{args.downscale} images, CPU, seeds {args.seeds}; "
-          f"nerfacto {args.nerf_iters} it (depth_loss_mult {args.nerf_depth_mult}), "
-          f"splatfacto {args.splat_steps} steps (depth_loss_mult {args.splat_depth_mult})")
+    if args.units_only:
+        return
+    print(f"\n{args.num_train} train views, test [4::8], CPU, seeds {args.seeds}; "
+          f"nerfacto 1/{args.downscale} images, {args.nerf_iters} it (depth_loss_mult {args.nerf_depth_mult}), "
+          f"splatfacto 1/{args.splat_downscale} images, {args.splat_steps} steps, <= {args.max_points} seed points "
+          f"(depth_loss_mult {args.splat_depth_mult})")
     for method in args.methods:
         diffs = []
         print(f"{method}: {'set':28s} {'depth':>7s} {'plain':>7s} {'diff':>7s}")
