@@ -50,6 +50,7 @@ __all__ = [
     "ExecutorUnavailable",
     "LocalExecutor",
     "RayExecutor",
+    "Ready",
     "Shared",
     "TaskError",
     "make_executor",
@@ -83,7 +84,9 @@ class Shared(Protocol):
 
 
 @dataclass(frozen=True)
-class _Value:
+class Ready:
+    """A handle to a value that is already here (the local executor's ``share`` and ``submit``)."""
+
     value: Any
 
     @property
@@ -166,7 +169,7 @@ class LocalExecutor:
         self.stats = ExecutorStats()
 
     def share(self, value: Any) -> Shared:
-        return _Value(value)
+        return Ready(value)
 
     def map(self, fn, items, *, describe=None, on_done=None, gpu=False, batch=None) -> list[Any]:
         t0 = time.perf_counter()
@@ -188,7 +191,7 @@ class LocalExecutor:
 
     def submit(self, fn, item, *, describe=None, gpu=False, returns=1) -> list[Shared]:
         (out,) = self.map(fn, [item], describe=describe)  # run now: the reference path
-        return [_Value(out)] if returns == 1 else [_Value(v) for v in _outputs(out, returns)]
+        return [Ready(out)] if returns == 1 else [Ready(v) for v in _outputs(out, returns)]
 
     def close(self) -> None:
         pass
@@ -256,6 +259,21 @@ class _RayValue:
         return ray.get(self.ref)
 
 
+def _ray_get(ref, name: str, retries: int):
+    """``ray.get(ref)``; a failure becomes a ``TaskError`` naming the job (``name``)."""
+    import ray
+
+    try:
+        return ray.get(ref)
+    except ray.exceptions.RayTaskError as err:
+        cause = err.cause if isinstance(err.cause, Exception) else None
+        if isinstance(cause, TaskError):
+            raise TaskError(str(cause)) from err
+        raise TaskError(f"{name} failed: {err}") from err
+    except ray.exceptions.RayError as err:  # the worker died more often than max_retries
+        raise TaskError(f"{name} failed after {retries} retries: {err}") from err
+
+
 @dataclass
 class _RayResult:
     """An output of a submitted task; ``get`` names the job when it failed. In the driver, the
@@ -263,6 +281,7 @@ class _RayResult:
 
     ref: Any
     name: str
+    retries: int
     timing: Any = None
     stats: ExecutorStats | None = None
 
@@ -271,22 +290,12 @@ class _RayResult:
         return self.ref.hex()
 
     def __getstate__(self) -> dict:  # a handle read inside another job carries no driver state
-        return {"ref": self.ref, "name": self.name, "timing": None, "stats": None}
+        return {"ref": self.ref, "name": self.name, "retries": self.retries, "timing": None, "stats": None}
 
     def get(self) -> Any:
-        import ray
-
-        try:
-            value = ray.get(self.ref)
-        except ray.exceptions.RayTaskError as err:
-            cause = err.cause if isinstance(err.cause, Exception) else None
-            if isinstance(cause, TaskError):
-                raise TaskError(str(cause)) from err
-            raise TaskError(f"{self.name} failed: {err}") from err
-        except ray.exceptions.RayError as err:
-            raise TaskError(f"{self.name} failed: {err}") from err
+        value = _ray_get(self.ref, self.name, self.retries)
         if self.timing is not None and self.stats is not None:
-            self.stats.task_seconds += ray.get(self.timing)
+            self.stats.task_seconds += _ray_get(self.timing, self.name, self.retries)
             self.timing = None
         return value
 
@@ -394,23 +403,14 @@ class RayExecutor:
         self.stats.tasks += 1
         self.stats.items += 1
         return [
-            _RayResult(ref, name, refs[-1] if k == 0 else None, self.stats if k == 0 else None)
+            _RayResult(
+                ref, name, self.max_retries, refs[-1] if k == 0 else None, self.stats if k == 0 else None
+            )
             for k, ref in enumerate(refs[:-1])
         ]
 
     def _get(self, ref, items: list, describe) -> tuple[list, float]:
-        ray = self._ray
-        try:
-            return ray.get(ref)
-        except ray.exceptions.RayTaskError as err:
-            cause = err.cause if isinstance(err.cause, Exception) else None
-            if isinstance(cause, TaskError):
-                raise TaskError(str(cause)) from err
-            raise TaskError(f"{_names(items, describe)} failed: {err}") from err
-        except ray.exceptions.RayError as err:  # the worker died more often than max_retries
-            raise TaskError(
-                f"{_names(items, describe)} failed after {self.max_retries} retries: {err}"
-            ) from err
+        return _ray_get(ref, _names(items, describe), self.max_retries)
 
     def close(self) -> None:
         if self._started and self._ray.is_initialized():

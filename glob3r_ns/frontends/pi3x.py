@@ -35,7 +35,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from glob3r_ns.executor import Shared
+from glob3r_ns.executor import Ready, Shared
 from glob3r_ns.frontends.classical import ClassicalFrontend, ClassicalFrontendConfig
 from glob3r_ns.models.checkpoint import PI3X_REPO, load_matching_head, load_pi3x
 from glob3r_ns.models.matching_head import MatchFeatures, MatchingHead
@@ -444,11 +444,6 @@ class Pi3XFrontend:
             self._models = self.executor.share((backbone.cpu().eval(), head.cpu().eval()))
             self._images: dict[int, object] = {}
 
-    # ---- one window in this process (the reference path) ------------------------------------
-    def keyframes(self, geo: WindowGeometry, previous_keyframes: tuple[int, ...]) -> tuple[int, ...]:
-        """Keyframes of the window by the coverage rule (global indices, sorted)."""
-        return select_window_keyframes(geo, self.config, previous_keyframes)
-
     def predict(
         self, images: ImageSet, window: Window, previous_keyframes: tuple[int, ...] = ()
     ) -> WindowPrediction:
@@ -478,9 +473,9 @@ class Pi3XFrontend:
             todo.pop(0)
             yield pred
         steps = (
-            self._local_steps(images, frames_of)
+            _LocalSteps(self, images, frames_of)
             if self.executor is None
-            else self._job_steps(images, frames_of, todo)
+            else _JobSteps(self, images, frames_of, todo)
         )
         # matching steps in flight, read in window order (none held back on the local path)
         pending: deque[tuple[Window, tuple[int, ...], WindowGeometry | None, object]] = deque()
@@ -512,12 +507,6 @@ class Pi3XFrontend:
         if cache is not None:
             cache.store(window, previous, pred, None)
         return pred
-
-    def _local_steps(self, images: ImageSet, frames_of: dict[int, tuple[int, ...]]) -> _LocalSteps:
-        return _LocalSteps(self, images, frames_of)
-
-    def _job_steps(self, images: ImageSet, frames_of, todo) -> _JobSteps:
-        return _JobSteps(self, images, frames_of, todo)
 
 
 def _pass_name(images: ImageSet, window_index: int, frames: tuple[int, ...]) -> str:
@@ -553,24 +542,16 @@ class _LocalSteps:
         self._current = (window.index, geo, feats)
         return geo
 
-    def matches(self, window: Window, keyframes: tuple[int, ...]) -> _Done:
+    def matches(self, window: Window, keyframes: tuple[int, ...]) -> Ready:
         index, geo, feats = self._current
         assert index == window.index
         self._current = None
         fe = self.fe
-        return _Done(
+        return Ready(
             _match(
                 fe.head, fe.config, fe.device, index, keyframes, geo, feats, _sizes(self.images, geo.frames)
             )
         )
-
-
-@dataclass(frozen=True)
-class _Done:
-    value: list[PairMatches]
-
-    def get(self) -> list[PairMatches]:
-        return self.value
 
 
 class _JobSteps:
@@ -585,7 +566,6 @@ class _JobSteps:
         self.depth = self.lookahead  # matching steps in flight before the oldest is read
         self._queue = list(todo)
         self._forward: dict[int, list] = {}  # window index -> [geometry handle, features handle]
-        self._pending: list[tuple[Window, object]] = []  # matching jobs in flight, in window order
         self._fill()
 
     def _image(self, f: int):
