@@ -53,6 +53,7 @@ __all__ = [
     "IntrinsicsDecision",
     "camera_problems",
     "corner_radius",
+    "decision_sample",
     "distortion_problem",
     "image_problems",
     "select_intrinsics",
@@ -82,6 +83,13 @@ class IntrinsicsConfig:
     max_radial_change: float = 0.5
     """Largest relative change of the radius by radial distortion inside the image (a SIMPLE_RADIAL
     or RADIAL camera bending the corners by more is a fisheye and needs a fisheye model)."""
+    max_decision_observations: int = 100_000
+    """The decision (hypotheses, free against held, the fixed-point check) runs on a random sample
+    of whole tracks holding about this many observations when the capture has more; the chosen
+    intrinsics are then refined once on all of them. The intrinsics are a property of the
+    capture, not of each image: a sample spread over every image decides them as well, and the
+    decision's cost (about eight refinements) stops growing with the sequence's length.
+    0: no sample."""
     min_observations: int = 15
     """A registered image needs at least this many inlier observations after refinement (COLMAP's
     min_num_matches)."""
@@ -236,6 +244,19 @@ def _kept(ref: RefineResult, threshold: float) -> int:
     return int(np.sum(np.isfinite(e) & (e <= threshold)))
 
 
+def decision_sample(tracks: Tracks, max_observations: int, seed: int = 0) -> np.ndarray | None:
+    """(P,) bool: whole tracks drawn at random until about ``max_observations`` observations, or
+    None when the tracks hold no more than that (or ``max_observations`` is 0): decide on all."""
+    lengths = tracks.track_lengths()
+    if max_observations <= 0 or int(lengths.sum()) <= max_observations:
+        return None
+    order = np.random.default_rng(seed).permutation(tracks.num_points)
+    take = order[np.cumsum(lengths[order]) <= max_observations]
+    mask = np.zeros(tracks.num_points, dtype=bool)
+    mask[take] = True
+    return mask
+
+
 def select_intrinsics(
     start: Callable[[Cameras], tuple[Poses, np.ndarray, Tracks]],
     cameras: Cameras,
@@ -243,16 +264,22 @@ def select_intrinsics(
     refine_config: RefineConfig,
     focal_from_pairs: bool,
     config: IntrinsicsConfig = IntrinsicsConfig(),
+    start_sample: Callable[[Cameras], tuple[Poses, np.ndarray, Tracks]] | None = None,
 ) -> tuple[RefineResult, IntrinsicsDecision]:
     """Refine with the intrinsics the capture determines (module docstring).
 
     start: cameras -> (poses, points (P, 3), tracks) of a global positioning with those cameras
         (the tracks' observations are the positioning's inliers, points indexed by them).
+    start_sample: the same on a sample of the tracks (``decision_sample``), or None: the decision
+        is then made on ``start``'s tracks and its chosen fit returned; with a sample, the chosen
+        intrinsics are refined once more on ``start``'s tracks (held instead if that camera is
+        implausible).
     cameras: the prior cameras; focal_from_pairs: the prior focal was estimated from the pairs
         (else it is an uninformed default and hypotheses around it are tried).
     refine_config: the refinement's options with everything the caller wants free, free.
     Returns the chosen refinement and the decision.
     """
+    decide = start if start_sample is None else start_sample
     threshold = float(refine_config.max_error_px[-1]) if refine_config.max_error_px else np.inf
     held_config = replace(refine_config, ba=_held(refine_config.ba))
     kept: dict[str, int] = {}
@@ -262,7 +289,7 @@ def select_intrinsics(
     for factor in factors:
         cams = replace(cameras, params=np.array(cameras.params))
         cams.params[:, :2] *= factor
-        poses, points, tracks = start(cams)
+        poses, points, tracks = decide(cams)
         if poses.registered.sum() < 2:
             continue
         # scoring needs the inliers only: the first round's looser adjustment, no final one (the
@@ -273,6 +300,8 @@ def select_intrinsics(
         kept[f"held at {cams.params[0, 0]:.1f} px"] = n
         if best is None or n > best[0]:
             best = (n, cams, ref, (poses, points, tracks))
+    if best is None and start_sample is not None:  # the sample placed too little: decide on all
+        return select_intrinsics(start, cameras, camera_of_image, refine_config, focal_from_pairs, config)
     if best is None:  # no hypothesis placed two images: let the caller report it
         poses, points, tracks = start(cameras)
         return refine(poses, cameras, camera_of_image, points, tracks, refine_config), IntrinsicsDecision(
@@ -288,7 +317,7 @@ def select_intrinsics(
         trials.append(("free", refine_config))
         if ba.refine_distortion and ba.refine_focal:
             trials.append(("focal only", replace(refine_config, ba=replace(ba, refine_distortion=False))))
-    chosen, freed = held_ref, ()
+    chosen, chosen_config, freed = held_ref, held_config, ()
     for name, cfg in trials:
         ref = refine(poses, cams, camera_of_image, points, tracks, cfg)
         n = _kept(ref, threshold)
@@ -306,7 +335,7 @@ def select_intrinsics(
             # adjustment keeps drifting with the bias of the noise instead
             f_a = ref.cameras.params[:, 0]
             again = replace(ref.cameras, params=np.array(ref.cameras.params))
-            p2, X2, t2 = start(again)
+            p2, X2, t2 = decide(again)
             other = refine(p2, again, camera_of_image, X2, t2, cfg) if p2.registered.sum() >= 2 else None
             f_b = other.cameras.params[:, 0] if other is not None else np.full_like(f_a, np.nan)
             spread = float(np.max(np.abs(np.log(f_a / f_b))))
@@ -316,16 +345,25 @@ def select_intrinsics(
                     f"reaches {f_a[0]:.1f} px, placed and adjusted again from there {f_b[0]:.1f} px)"
                 )
                 continue
-        chosen = ref
+        chosen, chosen_config = ref, cfg
         freed = tuple(
             x for x, on in (("focal", cfg.ba.refine_focal), ("distortion", cfg.ba.refine_distortion)) if on
         )
         break
+    if start_sample is not None:  # decided on the sample: the chosen intrinsics on every track
+        poses, points, tracks = start(cams)
+        chosen = refine(poses, cams, camera_of_image, points, tracks, chosen_config)
+        problems = camera_problems(chosen.cameras, config) if freed else []
+        if problems:
+            reasons.append("the chosen fit on all tracks rejected: " + "; ".join(problems))
+            chosen, freed = refine(poses, cams, camera_of_image, points, tracks, held_config), ()
+        kept["all tracks"] = _kept(chosen, threshold)
     decision = IntrinsicsDecision(cams.params[:, 0].copy(), freed, kept, tuple(reasons))
     log.info(
-        "intrinsics: prior focal %s px, freed %s; inlier observations %s%s",
+        "intrinsics: prior focal %s px, freed %s; inlier observations %s%s%s",
         np.round(decision.prior_focal, 1).tolist(),
         list(freed) or "nothing",
+        "(decided on a sample of the tracks) " if start_sample is not None else "",
         kept,
         "".join(f"; {r}" for r in reasons),
     )

@@ -19,6 +19,7 @@ import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
+from functools import partial
 from pathlib import Path
 from typing import Literal
 
@@ -34,6 +35,7 @@ from glob3r_ns.image_io import load_image_set
 from glob3r_ns.intrinsics import (
     IntrinsicsConfig,
     camera_problems,
+    decision_sample,
     image_problems,
     relative_poses_for_focal,
     select_intrinsics,
@@ -605,18 +607,24 @@ def _run_pipeline(images: ImageSet, config: PipelineConfig, progress, executor: 
                 pos.poses, cameras, images.camera_of_image, pos.points[kept], inlier_tracks, ref_config
             )
         else:
+            # long captures decide their intrinsics on a sample of the tracks (select_intrinsics)
+            sample = decision_sample(tracks, config.intrinsics_selection.max_decision_observations)
 
-            def start(cams: Cameras):
+            def start(cams: Cameras, sampled: bool = False):
                 if np.array_equal(cams.params, cameras.params):
-                    return pos.poses, pos.points[kept], inlier_tracks
+                    if not sampled:
+                        return pos.poses, pos.points[kept], inlier_tracks
+                    t, k = inlier_tracks.subset_with_index(sample[kept][inlier_tracks.point_ids])
+                    return pos.poses, pos.points[kept][k], t
                 # the frontend's relative rotations assumed the prior focal: recompute them
                 ms = relative_poses_for_focal(matches, cams, images.camera_of_image)
                 g = build_view_graph(ms, tracks, n)
                 r = average_rotations(g, initial_rotations(g), config.rotation_averaging)
+                use = tracks.subset(sample[tracks.point_ids]) if sampled else tracks
                 p = global_positioning(
-                    r.rotations, r.registered, tracks, cams, images.camera_of_image, config.positioning
+                    r.rotations, r.registered, use, cams, images.camera_of_image, config.positioning
                 )
-                t, k = tracks.subset_with_index(p.inlier_observations)
+                t, k = use.subset_with_index(p.inlier_observations)
                 return p.poses, p.points[k], t
 
             ref, decision = select_intrinsics(
@@ -626,6 +634,7 @@ def _run_pipeline(images: ImageSet, config: PipelineConfig, progress, executor: 
                 ref_config,
                 _focal_from_pairs(images, matches, predictions),
                 config.intrinsics_selection,
+                None if sample is None else partial(start, sampled=True),
             )
             warnings += [f"intrinsics: {r}" for r in decision.reasons]
             # what the capture does not determine stays held; the principal point is freed only

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import itertools
+import logging
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -13,7 +15,13 @@ from glob3r_ns.bundle_adjustment import BAConfig, bundle_adjust
 from glob3r_ns.evaluation.ground_truth import load_ground_truth
 from glob3r_ns.evaluation.metrics import pose_metrics
 from glob3r_ns.geometry import rotation_angle_deg
-from glob3r_ns.intrinsics import IntrinsicsConfig, camera_problems, distortion_problem, image_problems
+from glob3r_ns.intrinsics import (
+    IntrinsicsConfig,
+    camera_problems,
+    decision_sample,
+    distortion_problem,
+    image_problems,
+)
 from glob3r_ns.pipeline import PipelineConfig, reconstruct
 from glob3r_ns.refinement import RefineConfig, refine
 from glob3r_ns.synthetic import SyntheticConfig, render_scene, write_scene
@@ -150,3 +158,47 @@ def test_forward_motion_focal_is_recovered_or_held_never_run_away(tmp_path):
     m = pose_metrics(rec.names, rec.poses, gt, focal_pred=rec.cameras.params[rec.camera_of_image, 0])
     assert m.num_registered == m.num_images == 12
     assert m.auc30 > 0.97 and m.rra1 == 1.0, m
+
+
+def test_decision_sample_takes_whole_tracks_up_to_the_budget():
+    rng = np.random.default_rng(0)
+    lengths = rng.integers(2, 9, 500)
+    point_ids = np.repeat(np.arange(500), lengths)
+    o = point_ids.shape[0]
+    tracks = Tracks(np.zeros(o, np.int64), point_ids, np.zeros((o, 2)), np.ones(o), 500)
+    assert decision_sample(tracks, o) is None and decision_sample(tracks, 0) is None
+    mask = decision_sample(tracks, o // 3)
+    assert mask.shape == (500,) and mask.dtype == bool
+    taken = int(lengths[mask].sum())
+    assert o // 3 - 8 <= taken <= o // 3  # whole tracks, at most the budget, short by less than one track
+    assert np.array_equal(mask, decision_sample(tracks, o // 3))  # deterministic
+    assert not np.array_equal(mask, decision_sample(tracks, o // 3, seed=1))
+
+
+@pytest.mark.slow
+def test_intrinsics_decided_on_a_sample_match_the_decision_on_all_tracks(tmp_path, caplog):
+    """A long capture decides its intrinsics on a sample of its tracks, then refines them once on
+    all: the same freed parameters, and the focal and poses as accurate as deciding on all."""
+    true_f = 300.0
+    scene = render_scene(SyntheticConfig(num_images=12, width=320, height=240, seed=5, focal=true_f))
+    write_scene(scene, tmp_path)
+    gt = load_ground_truth(tmp_path / "transforms.json")
+    out = {}
+    for budget in (0, 8000):
+        cfg = PipelineConfig(
+            depth=False, intrinsics_selection=replace(IntrinsicsConfig(), max_decision_observations=budget)
+        )
+        caplog.clear()
+        with caplog.at_level(logging.INFO, logger="glob3r_ns.intrinsics"):
+            rec = reconstruct(tmp_path / "images", None, cfg).reconstruction
+        line = [r.getMessage() for r in caplog.records if r.getMessage().startswith("intrinsics:")]
+        assert len(line) == 1
+        out[budget] = (rec, line[0])
+        m = pose_metrics(rec.names, rec.poses, gt, focal_pred=rec.cameras.params[rec.camera_of_image, 0])
+        assert m.num_registered == 12 and m.auc30 > 0.97, (budget, m)
+        assert abs(rec.cameras.params[0, 0] / true_f - 1) < 0.01, (budget, rec.cameras.params[0])
+    (full, full_line), (part, part_line) = out[0], out[8000]
+    assert "sample" not in full_line and "decided on a sample" in part_line and "'all tracks'" in part_line
+    assert full_line.split(";")[0].split("freed")[1] == part_line.split(";")[0].split("freed")[1]
+    assert full.tracks.num_observations > 8000
+    assert abs(part.cameras.params[0, 0] / full.cameras.params[0, 0] - 1) < 0.005
