@@ -49,7 +49,6 @@ from glob3r_ns.refinement import RefineConfig, RefineResult, refine
 from glob3r_ns.types import Cameras, Poses, Tracks
 
 __all__ = [
-    "DecisionSample",
     "IntrinsicsConfig",
     "IntrinsicsDecision",
     "camera_problems",
@@ -87,16 +86,13 @@ class IntrinsicsConfig:
     max_radial_change: float = 0.5
     """Largest relative change of the radius by radial distortion inside the image (a SIMPLE_RADIAL
     or RADIAL camera bending the corners by more is a fisheye and needs a fisheye model)."""
-    max_decision_images: int = 200
     max_decision_observations: int = 100_000
-    """Captures of more images or observations than these decide their intrinsics (hypotheses,
-    free against held, the fixed-point check: about eight refinements) on a sample: at most this
-    many images evenly spread along the capture's order, and of their tracks whole tracks drawn at
-    random up to about this many observations; the chosen intrinsics are then refined once on all
-    images and tracks. The intrinsics are a property of the capture, not of each image, and a
-    sample spread over it decides them as well, while the decision's cost stops growing with the
-    capture (at 800 frames of an orbit each of its refinements took 25-70 s on every image, the
-    dense camera system alone 1.3 s per iteration). 0: no limit."""
+    """The decision (hypotheses, free against held, the fixed-point check) runs on a random sample
+    of whole tracks holding about this many observations when the capture has more; the chosen
+    intrinsics are then refined once on all of them. The intrinsics are a property of the
+    capture, not of each image: a sample spread over every image decides them as well, and the
+    decision's cost (about eight refinements) stops growing with the sequence's length.
+    0: no sample."""
     min_observations: int = 15
     """A registered image needs at least this many inlier observations after refinement (COLMAP's
     min_num_matches)."""
@@ -251,47 +247,17 @@ def _kept(ref: RefineResult, threshold: float) -> int:
     return int(np.sum(np.isfinite(e) & (e <= threshold)))
 
 
-@dataclass(frozen=True)
-class DecisionSample:
-    """What ``select_intrinsics`` decides on. images: (N,) bool; observations: (O,) bool over the
-    tracks' observations (in those images, of the drawn tracks)."""
-
-    images: np.ndarray
-    observations: np.ndarray
-
-
-def decision_sample(
-    tracks: Tracks,
-    order: np.ndarray,
-    max_images: int,
-    max_observations: int,
-    seed: int = 0,
-) -> DecisionSample | None:
-    """The sample of ``IntrinsicsConfig.max_decision_images`` / ``max_decision_observations``, or
-    None when the capture is within both (decide on everything).
-
-    order: (N,) position of each image in the capture's order (sequence or pseudo-order); the
-    images kept are evenly spaced along it. Tracks keep their observations in those images; whole
-    tracks are then drawn at random until about ``max_observations`` observations."""
-    N = int(order.shape[0])
-    few_images = max_images <= 0 or N <= max_images
-    if few_images and (max_observations <= 0 or tracks.num_observations <= max_observations):
+def decision_sample(tracks: Tracks, max_observations: int, seed: int = 0) -> np.ndarray | None:
+    """(P,) bool: whole tracks drawn at random until about ``max_observations`` observations, or
+    None when the tracks hold no more than that (or ``max_observations`` is 0): decide on all."""
+    lengths = tracks.track_lengths()
+    if max_observations <= 0 or int(lengths.sum()) <= max_observations:
         return None
-    images = np.ones(N, dtype=bool)
-    if not few_images:
-        images[:] = False
-        images[
-            np.argsort(order, kind="stable")[np.round(np.linspace(0, N - 1, max_images)).astype(np.int64)]
-        ] = True
-    keep = images[tracks.image_ids]
-    lengths = np.bincount(tracks.point_ids[keep], minlength=tracks.num_points)
-    lengths[lengths < 2] = 0  # a point seen once in the sample constrains nothing
-    if max_observations > 0 and int(lengths.sum()) > max_observations:
-        perm = np.random.default_rng(seed).permutation(tracks.num_points)
-        drawn = np.zeros(tracks.num_points, dtype=bool)
-        drawn[perm[np.cumsum(lengths[perm]) <= max_observations]] = True
-        lengths[~drawn] = 0
-    return DecisionSample(images, keep & (lengths[tracks.point_ids] >= 2))
+    order = np.random.default_rng(seed).permutation(tracks.num_points)
+    take = order[np.cumsum(lengths[order]) <= max_observations]
+    mask = np.zeros(tracks.num_points, dtype=bool)
+    mask[take] = True
+    return mask
 
 
 def select_intrinsics(
@@ -307,10 +273,10 @@ def select_intrinsics(
 
     start: cameras -> (poses, points (P, 3), tracks) of a global positioning with those cameras
         (the tracks' observations are the positioning's inliers, points indexed by them).
-    start_sample: the same on a sample (``decision_sample``), or None: the decision
+    start_sample: the same on a sample of the tracks (``decision_sample``), or None: the decision
         is then made on ``start``'s tracks and its chosen fit returned; with a sample, the chosen
-        intrinsics are refined once more on ``start``'s images and tracks (held instead if that
-        camera is implausible).
+        intrinsics are refined once more on ``start``'s tracks (held instead if that camera is
+        implausible).
     cameras: the prior cameras; focal_from_pairs: the prior focal was estimated from the pairs
         (else it is an uninformed default and hypotheses around it are tried).
     refine_config: the refinement's options with everything the caller wants free, free.
@@ -387,7 +353,7 @@ def select_intrinsics(
             x for x, on in (("focal", cfg.ba.refine_focal), ("distortion", cfg.ba.refine_distortion)) if on
         )
         break
-    if start_sample is not None:  # decided on the sample: the chosen intrinsics on everything
+    if start_sample is not None:  # decided on the sample: the chosen intrinsics on every track
         poses, points, tracks = start(cams)
         chosen = refine(poses, cams, camera_of_image, points, tracks, chosen_config)
         problems = camera_problems(chosen.cameras, config) if freed else []
@@ -400,7 +366,7 @@ def select_intrinsics(
         "intrinsics: prior focal %s px, freed %s; inlier observations %s%s%s",
         np.round(decision.prior_focal, 1).tolist(),
         list(freed) or "nothing",
-        "(decided on a sample) " if start_sample is not None else "",
+        "(decided on a sample of the tracks) " if start_sample is not None else "",
         kept,
         "".join(f"; {r}" for r in reasons),
     )

@@ -607,30 +607,20 @@ def _run_pipeline(images: ImageSet, config: PipelineConfig, progress, executor: 
                 pos.poses, cameras, images.camera_of_image, pos.points[kept], inlier_tracks, ref_config
             )
         else:
-            # long captures decide their intrinsics on a sample (select_intrinsics)
-            isc = config.intrinsics_selection
-            sample = decision_sample(
-                tracks, plan_order(plan, n), isc.max_decision_images, isc.max_decision_observations
-            )
+            # long captures decide their intrinsics on a sample of the tracks (select_intrinsics)
+            sample = decision_sample(tracks, config.intrinsics_selection.max_decision_observations)
 
             def start(cams: Cameras, sampled: bool = False):
                 if np.array_equal(cams.params, cameras.params):
                     if not sampled:
                         return pos.poses, pos.points[kept], inlier_tracks
-                    t, k = tracks.subset_with_index(pos.inlier_observations & sample.observations)
-                    return (
-                        replace(pos.poses, registered=pos.poses.registered & sample.images),
-                        pos.points[k],
-                        t,
-                    )
-                use, ms = tracks, matches
-                if sampled:
-                    use = tracks.subset(sample.observations)
-                    ms = [m for m in matches if sample.images[m.i] and sample.images[m.j]]
+                    t, k = inlier_tracks.subset_with_index(sample[kept][inlier_tracks.point_ids])
+                    return pos.poses, pos.points[kept][k], t
                 # the frontend's relative rotations assumed the prior focal: recompute them
-                ms = relative_poses_for_focal(ms, cams, images.camera_of_image)
-                g = build_view_graph(ms, use, n)
+                ms = relative_poses_for_focal(matches, cams, images.camera_of_image)
+                g = build_view_graph(ms, tracks, n)
                 r = average_rotations(g, initial_rotations(g), config.rotation_averaging)
+                use = tracks.subset(sample[tracks.point_ids]) if sampled else tracks
                 p = global_positioning(
                     r.rotations, r.registered, use, cams, images.camera_of_image, config.positioning
                 )

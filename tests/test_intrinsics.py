@@ -160,47 +160,34 @@ def test_forward_motion_focal_is_recovered_or_held_never_run_away(tmp_path):
     assert m.auc30 > 0.97 and m.rra1 == 1.0, m
 
 
-def test_decision_sample_spreads_images_and_takes_whole_tracks_up_to_the_budget():
+def test_decision_sample_takes_whole_tracks_up_to_the_budget():
     rng = np.random.default_rng(0)
-    N, P = 40, 500
-    point_ids = np.repeat(np.arange(P), 6)
-    first = rng.integers(0, N - 6, P)
-    image_ids = (first[:, None] + np.arange(6)).reshape(-1)  # each point in 6 consecutive images
+    lengths = rng.integers(2, 9, 500)
+    point_ids = np.repeat(np.arange(500), lengths)
     o = point_ids.shape[0]
-    tracks = Tracks(image_ids, point_ids, np.zeros((o, 2)), np.ones(o), P)
-    order = np.arange(N)[::-1].copy()  # the capture walks the images backwards
-    assert decision_sample(tracks, order, N, o) is None and decision_sample(tracks, order, 0, 0) is None
-    # observations only
-    s = decision_sample(tracks, order, N, o // 3)
-    assert s.images.all() and s.observations.shape == (o,)
-    taken = int(s.observations.sum())
-    assert o // 3 - 6 <= taken <= o // 3  # whole tracks, at most the budget, short by less than one
-    assert np.all(np.bincount(point_ids[s.observations], minlength=P) % 6 == 0)
-    assert np.array_equal(s.observations, decision_sample(tracks, order, N, o // 3).observations)
-    assert not np.array_equal(s.observations, decision_sample(tracks, order, N, o // 3, seed=1).observations)
-    # images: evenly spaced along the order (first and last kept), observations only in them,
-    # and no point left with a single observation
-    s = decision_sample(tracks, order, 10, 0)
-    kept = np.flatnonzero(s.images)
-    assert kept.shape == (10,) and kept[0] == 0 and kept[-1] == N - 1
-    assert np.ptp(np.diff(kept)) <= 1
-    assert not s.observations[~s.images[image_ids]].any()
-    assert np.all(np.bincount(point_ids[s.observations], minlength=P)[point_ids[s.observations]] >= 2)
+    tracks = Tracks(np.zeros(o, np.int64), point_ids, np.zeros((o, 2)), np.ones(o), 500)
+    assert decision_sample(tracks, o) is None and decision_sample(tracks, 0) is None
+    mask = decision_sample(tracks, o // 3)
+    assert mask.shape == (500,) and mask.dtype == bool
+    taken = int(lengths[mask].sum())
+    assert o // 3 - 8 <= taken <= o // 3  # whole tracks, at most the budget, short by less than one track
+    assert np.array_equal(mask, decision_sample(tracks, o // 3))  # deterministic
+    assert not np.array_equal(mask, decision_sample(tracks, o // 3, seed=1))
 
 
 @pytest.mark.slow
 def test_intrinsics_decided_on_a_sample_match_the_decision_on_all_tracks(tmp_path, caplog):
-    """A long capture decides its intrinsics on a sample (8 of its 12 images, part of their
-    tracks), then refines them once on everything: the same freed parameters, and the focal and
-    poses as accurate as deciding on all."""
+    """A long capture decides its intrinsics on a sample of its tracks, then refines them once on
+    all: the same freed parameters, and the focal and poses as accurate as deciding on all."""
     true_f = 300.0
     scene = render_scene(SyntheticConfig(num_images=12, width=320, height=240, seed=5, focal=true_f))
     write_scene(scene, tmp_path)
     gt = load_ground_truth(tmp_path / "transforms.json")
     out = {}
     for budget in (0, 8000):
-        selection = replace(IntrinsicsConfig(), max_decision_observations=budget, max_decision_images=8)
-        cfg = PipelineConfig(depth=False, intrinsics_selection=selection if budget else IntrinsicsConfig())
+        cfg = PipelineConfig(
+            depth=False, intrinsics_selection=replace(IntrinsicsConfig(), max_decision_observations=budget)
+        )
         caplog.clear()
         with caplog.at_level(logging.INFO, logger="glob3r_ns.intrinsics"):
             rec = reconstruct(tmp_path / "images", None, cfg).reconstruction
