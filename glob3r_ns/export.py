@@ -245,11 +245,7 @@ def _remove_stale_tmp(output_dir: Path) -> None:
 def _remove_stale_depth(output_dir: Path, num_downscales: int) -> None:
     """Remove depth folders of an earlier export that this one does not write
     (``num_downscales`` -1: no depth at all, so depth/ and confidence/ go too)."""
-    stale = (
-        []
-        if num_downscales >= 0
-        else [output_dir / "depth", output_dir / "confidence", output_dir / "depth_npy"]
-    )
+    stale = [] if num_downscales >= 0 else [output_dir / "depth", output_dir / "confidence", output_dir / "depth_npy"]
     stale += [output_dir / f"depths_{2**k}" for k in range(max(num_downscales, 0) + 1, 8)]
     for folder in stale:
         if folder.is_dir():
@@ -673,9 +669,7 @@ def export_reconstruction(
             depth, images.images, recon.cameras, recon.camera_of_image, recon.poses
         )
         dense_ply = output_dir / "dense_pc.ply"
-        _write_ply(
-            dense_ply, dense_points @ APPLIED_TRANSFORM[:, :3].T + APPLIED_TRANSFORM[:, 3], dense_colors
-        )
+        _write_ply(dense_ply, dense_points @ APPLIED_TRANSFORM[:, :3].T + APPLIED_TRANSFORM[:, 3], dense_colors)
     _remove_stale_depth(output_dir, num_downscales if depth_dir is not None else -1)
     undistorted_dir = None
     if np.any(recon.cameras.params[:, 4:8] != 0) and all(
@@ -718,9 +712,7 @@ def export_reconstruction(
         dense_ply_path=output_dir / "dense_pc.ply" if depth_dir is not None else None,
         undistorted_dir=undistorted_dir,
         skipped_depth=(
-            {images.names[i]: why for i, why in depth.skipped.items() if registered[i]}
-            if depth is not None
-            else None
+            {images.names[i]: why for i, why in depth.skipped.items() if registered[i]} if depth is not None else None
         ),
     )
 

@@ -264,9 +264,7 @@ class _View:
     params: np.ndarray
 
 
-def _make_view(
-    image: np.ndarray, params: np.ndarray, scale: float, device, rays: dict | None = None
-) -> _View:
+def _make_view(image: np.ndarray, params: np.ndarray, scale: float, device, rays: dict | None = None) -> _View:
     """``rays``: optional cache of ray grids keyed by (camera parameters, grid size), shared by
     the images of one camera (the undistortion of a grid is the same for all of them)."""
     h, w = image.shape[:2]

@@ -78,9 +78,7 @@ def rasterize(
         backend = "cuda" if means.is_cuda else "reference"
     if backend == "cuda":
         if not means.is_cuda:
-            raise ValueError(
-                "The CUDA rasteriser needs the Gaussians on a CUDA device; use backend='reference'"
-            )
+            raise ValueError("The CUDA rasteriser needs the Gaussians on a CUDA device; use backend='reference'")
         from gsplat.rendering import rasterization
 
         return rasterization(
@@ -155,9 +153,7 @@ def rasterize_reference(
             f"{tuple(quats.shape)}, {tuple(scales.shape)}, {tuple(opacities.shape)}"
         )
     if viewmats.shape != (C, 4, 4) or Ks.shape != (C, 3, 3):
-        raise ValueError(
-            f"Expected viewmats (C, 4, 4) and Ks (C, 3, 3); got {tuple(viewmats.shape)}, {tuple(Ks.shape)}"
-        )
+        raise ValueError(f"Expected viewmats (C, 4, 4) and Ks (C, 3, 3); got {tuple(viewmats.shape)}, {tuple(Ks.shape)}")
     if render_mode not in ("RGB", "D", "ED", "RGB+D", "RGB+ED"):
         raise ValueError(f"Unknown render_mode {render_mode!r}")
 

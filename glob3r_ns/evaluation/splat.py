@@ -33,9 +33,7 @@ __all__ = [
 ]
 
 
-def export_synthetic(
-    scene, out: Path, *, num_points: int = 400, dense_points: int = 0, seed: int = 0
-) -> Path:
+def export_synthetic(scene, out: Path, *, num_points: int = 400, dense_points: int = 0, seed: int = 0) -> Path:
     """Export ``scene`` (``glob3r_ns.synthetic.SyntheticScene``) to ``out`` as our export does.
 
     Sparse points: ``num_points`` pixels per view with a surface, back-projected with the exact
@@ -115,9 +113,7 @@ def export_synthetic(
 
 def write_binary_ply(path: Path, xyz: np.ndarray, rgb: np.ndarray) -> None:
     """Binary little-endian PLY: float x y z, uchar red green blue."""
-    dtype = np.dtype(
-        [("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("red", "u1"), ("green", "u1"), ("blue", "u1")]
-    )
+    dtype = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("red", "u1"), ("green", "u1"), ("blue", "u1")])
     rows = np.empty(xyz.shape[0], dtype=dtype)
     rows["x"], rows["y"], rows["z"] = xyz[:, 0], xyz[:, 1], xyz[:, 2]
     rows["red"], rows["green"], rows["blue"] = rgb[:, 0], rgb[:, 1], rgb[:, 2]
@@ -145,9 +141,7 @@ def sparse_view_split(file_paths: list[str], num_train: int = 8) -> tuple[list[s
     return rest, test
 
 
-def write_split_transforms(
-    out: Path, train: list[str], test: list[str], name: str = "transforms_split.json"
-) -> Path:
+def write_split_transforms(out: Path, train: list[str], test: list[str], name: str = "transforms_split.json") -> Path:
     """Copy of ``out/transforms.json`` with ``train/val/test_filenames`` (frames outside both
     lists are dropped). Returns its path (pass it as the dataparser's data)."""
     meta = json.loads((Path(out) / "transforms.json").read_text())
@@ -227,9 +221,7 @@ def train_splatfacto(cfg, steps: int | None = None, before=None) -> SplatRun:
         pipeline.train()
         optimizers = Optimizers(cfg.optimizers, pipeline.get_param_groups())
         callbacks = pipeline.get_training_callbacks(
-            TrainingCallbackAttributes(
-                optimizers=optimizers, grad_scaler=None, pipeline=pipeline, trainer=None
-            )
+            TrainingCallbackAttributes(optimizers=optimizers, grad_scaler=None, pipeline=pipeline, trainer=None)
         )
         run = SplatRun(pipeline)
         if before is not None:
@@ -246,13 +238,7 @@ def train_splatfacto(cfg, steps: int | None = None, before=None) -> SplatRun:
             for cb in callbacks:
                 cb.run_callback_at_location(step, location=TrainingCallbackLocation.AFTER_TRAIN_ITERATION)
             run.losses.append({k: float(v.detach()) for k, v in loss_dict.items()})
-            run.metrics.append(
-                {
-                    k: float(torch.as_tensor(v).detach())
-                    for k, v in metrics.items()
-                    if torch.as_tensor(v).numel() == 1
-                }
-            )
+            run.metrics.append({k: float(torch.as_tensor(v).detach()) for k, v in metrics.items() if torch.as_tensor(v).numel() == 1})
     return run
 
 
@@ -296,11 +282,7 @@ def train_view_depth_error(pipeline) -> float:
             camera = dm.train_dataset.cameras[i : i + 1].to(model.device)
             outputs = model.get_outputs_for_camera(camera)
             errors.append(
-                float(
-                    confidence_weighted_depth_loss(
-                        outputs["expected_depth"], packed[..., :1], packed[..., 1:2]
-                    )
-                )
+                float(confidence_weighted_depth_loss(outputs["expected_depth"], packed[..., :1], packed[..., 1:2]))
             )
     model.train()
     return float(np.mean(errors))  # not a pytest test despite its name
