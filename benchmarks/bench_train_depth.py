@@ -2,7 +2,7 @@
 
     .venv/bin/python benchmarks/bench_train_depth.py --data OUT1 OUT2 ... [--seeds 0 1]
         [--nerf-iters 600] [--splat-steps 300] [--downscale 4] [--splat-downscale 8]
-        [--methods nerfacto splatfacto] [--separate-effects]
+        [--methods nerfacto splatfacto] [--splat-sides shipped no-loss plain]
 
 Each OUT is what ``ns-process-data glob3r --data IMAGES --output-dir OUT`` writes with dense
 depth on (our poses, our depth). Protocol (as ``bench_splat.py``): frames sorted by name, test
@@ -15,14 +15,17 @@ settings; both sides of a pair use the same seed, the same iterations and the sa
   ``configs/method_configs.py``) vs ``glob3r-nerfacto``, both with the small model of
   ``PsnrConfig.tiny``.
 - splatfacto: ``glob3r-splatfacto`` as shipped (seeded from ``dense_pc.ply``, confidence-weighted
-  depth loss) vs plain splatfacto on the same data (seeded from ``sparse_pc.ply``, no depth loss);
-  ``--separate-effects`` adds a third run (dense seeds, no depth loss) that separates the two.
+  depth loss) vs the same model without the depth loss (the same seeds, ``depth_loss_mult`` 0):
+  the issue's "with vs without the depth loss"; and (``--splat-sides`` with ``plain``, on by
+  default) plain splatfacto on the same data (seeded from ``sparse_pc.ply``, no depth loss).
   Densification starts at splatfacto's step 500, so runs of fewer steps keep the seed count
-  (at most ``--max-points``, the same subset on every side).
+  (at most ``--max-points``, chosen by the dataparser's ``init_subsample``, the same rule on
+  every side).
 
-Printed per set and seed: mean test-view PSNR of each side and the difference; then the mean
-difference per set over seeds, the mean over sets and the worst set. Timings are not reported
-(the shared machine is loaded; this measures quality only).
+Printed per set and seed: mean test-view PSNR of each side and the differences (shipped - no
+depth loss, shipped - plain); then the mean differences per set over seeds, the mean over sets
+and the worst set. Timings are not reported (the shared machine is loaded; this measures
+quality only).
 """
 
 from __future__ import annotations
@@ -160,23 +163,31 @@ def run_nerfacto(split_json: Path, args, seed: int) -> tuple[float, float]:
     return psnr[0], psnr[1]
 
 
-def run_splatfacto(split_json: Path, args, seed: int) -> tuple[float, float, float]:
-    """(as shipped: dense seeds + depth loss, plain: sparse seeds no depth loss, dense seeds no
-    depth loss) test-view PSNR."""
+SPLAT_SIDES = {  # side: (seed points, depth loss on)
+    "shipped": ("dense", True),
+    "no-loss": ("dense", False),
+    "plain": ("sparse", False),
+}
+
+
+def run_splatfacto(split_json: Path, args, seed: int) -> dict[str, float]:
+    """Test-view PSNR of each of ``args.splat_sides``: shipped (dense seeds + depth loss), no-loss
+    (dense seeds, no depth loss), plain (sparse seeds, no depth loss); NaN for a side not run."""
     from glob3r_ns.evaluation.splat import splatfacto_config, test_view_psnr, train_splatfacto
 
-    psnr = []
-    runs = [(args.splat_depth_mult, "dense"), (0.0, "sparse")] + ([(0.0, "dense")] if args.separate_effects else [])
-    for mult, init in runs:
+    psnr = dict.fromkeys(SPLAT_SIDES, float("nan"))
+    for side in args.splat_sides:
+        init, depth = SPLAT_SIDES[side]
+        mult = args.splat_depth_mult if depth else 0.0
         cfg = splatfacto_config(split_json, depth_loss_mult=mult, steps=args.splat_steps,
                                 max_init_points=args.max_points, seed=seed)
         cfg.pipeline.datamanager.dataparser.downscale_factor = args.splat_downscale
         cfg.pipeline.datamanager.dataparser.init_points = init
         run = train_splatfacto(cfg)
-        psnr.append(float(np.mean(test_view_psnr(run.pipeline))))
-        print(f"  splatfacto {init} seeds, depth_loss_mult {mult}: PSNR {psnr[-1]:.2f}; "
+        psnr[side] = float(np.mean(test_view_psnr(run.pipeline)))
+        print(f"  splatfacto {side}: {init} seeds, depth_loss_mult {mult}: PSNR {psnr[side]:.2f}; "
               f"{run.pipeline.model.num_points} Gaussians; last losses {final_losses(run)}", flush=True)
-    return psnr[0], psnr[1], (psnr[2] if len(psnr) > 2 else float("nan"))
+    return psnr
 
 
 def main() -> None:
@@ -200,8 +211,9 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--units-only", action="store_true",
                         help="only check the depth's units against the sparse points (no training)")
-    parser.add_argument("--separate-effects", action="store_true",
-                        help="splatfacto: also train dense seeds without the depth loss (seeding vs loss)")
+    parser.add_argument("--splat-sides", nargs="+", choices=list(SPLAT_SIDES), default=list(SPLAT_SIDES),
+                        help="splatfacto runs: shipped (dense seeds + depth loss), no-loss (dense seeds), "
+                             "plain (sparse seeds, no depth loss)")
     args = parser.parse_args()
     import os
 
@@ -241,27 +253,38 @@ def main() -> None:
                           f"({time.perf_counter() - t0:.0f} s)", flush=True)
                 if "splatfacto" in args.methods:
                     t0 = time.perf_counter()
-                    a, b, c = run_splatfacto(split_json, args, seed)
-                    res["splatfacto"].append((a, b, c))
-                    print(f"{out.name:28s} seed {seed} splatfacto: depth {a:6.2f}  plain {b:6.2f}  diff {a - b:+.2f} dB "
-                          f"(dense seeds, no depth loss {c:6.2f}: depth loss alone {a - c:+.2f} dB) "
-                          f"({time.perf_counter() - t0:.0f} s)", flush=True)
+                    p = run_splatfacto(split_json, args, seed)
+                    res["splatfacto"].append((p["shipped"], p["no-loss"], p["plain"]))
+                    print(f"{out.name:28s} seed {seed} splatfacto: shipped {p['shipped']:6.2f}  "
+                          f"no depth loss {p['no-loss']:6.2f}  plain {p['plain']:6.2f}  "
+                          f"shipped - no depth loss {p['shipped'] - p['no-loss']:+.2f} dB  "
+                          f"shipped - plain {p['shipped'] - p['plain']:+.2f} dB ({time.perf_counter() - t0:.0f} s)", flush=True)
     if args.units_only:
         return
     print(f"\n{args.num_train} train views, test [4::8], CPU, seeds {args.seeds}; "
           f"nerfacto 1/{args.downscale} images, {args.nerf_iters} it (depth_loss_mult {args.nerf_depth_mult}), "
           f"splatfacto 1/{args.splat_downscale} images, {args.splat_steps} steps, <= {args.max_points} seed points "
           f"(depth_loss_mult {args.splat_depth_mult})")
-    for method in args.methods:
+    if "nerfacto" in args.methods:
         diffs = []
-        print(f"{method}: {'set':28s} {'depth':>7s} {'plain':>7s} {'diff':>7s}")
+        print(f"nerfacto: {'set':28s} {'depth':>7s} {'plain':>7s} {'diff':>7s}")
         for name, res in rows.items():
-            r = np.array(res[method])
-            d = float(np.mean(r[:, 0] - r[:, 1]))
-            diffs.append(d)
-            print(f"{'':11s}{name:28s} {r[:, 0].mean():7.2f} {r[:, 1].mean():7.2f} {d:+7.2f}")
-        if diffs:
-            print(f"{method}: mean difference (depth - plain) {np.mean(diffs):+.2f} dB; worst set {min(diffs):+.2f} dB")
+            r = np.array(res["nerfacto"])
+            diffs.append(float(np.mean(r[:, 0] - r[:, 1])))
+            print(f"{'':10s}{name:28s} {r[:, 0].mean():7.2f} {r[:, 1].mean():7.2f} {diffs[-1]:+7.2f}")
+        print(f"nerfacto: mean difference (depth - plain) {np.mean(diffs):+.2f} dB; worst set {min(diffs):+.2f} dB")
+    if "splatfacto" in args.methods:
+        loss, plain = [], []
+        print(f"splatfacto: {'set':28s} {'shipped':>8s} {'no-loss':>8s} {'plain':>8s} {'-no-loss':>9s} {'-plain':>7s}")
+        for name, res in rows.items():
+            r = np.array(res["splatfacto"])
+            loss.append(float(np.mean(r[:, 0] - r[:, 1])))
+            plain.append(float(np.mean(r[:, 0] - r[:, 2])))
+            print(f"{'':12s}{name:28s} {r[:, 0].mean():8.2f} {r[:, 1].mean():8.2f} {r[:, 2].mean():8.2f} "
+                  f"{loss[-1]:+9.2f} {plain[-1]:+7.2f}")
+        for label, d in (("shipped - no depth loss", loss), ("shipped - plain splatfacto", plain)):
+            if not np.all(np.isnan(d)):
+                print(f"splatfacto: {label}: mean over sets {np.mean(d):+.2f} dB; worst set {min(d):+.2f} dB")
 
 
 if __name__ == "__main__":
