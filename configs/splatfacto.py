@@ -56,6 +56,7 @@ __all__ = [
     "Glob3rSplatfactoModelConfig",
     "glob3r_splatfacto",
     "read_ply_points",
+    "voxel_subsample",
 ]
 
 logger = logging.getLogger(__name__)
@@ -122,6 +123,47 @@ def read_ply_points(path: Path) -> tuple[np.ndarray, np.ndarray]:
     return xyz, rgb
 
 
+def voxel_subsample(xyz: np.ndarray, max_points: int, iterations: int = 20) -> np.ndarray:
+    """Indices of at most ``max_points`` of the (P, 3) points ``xyz`` spread evenly over space:
+    one point per cell of a cubic voxel grid (the point nearest its cell's mean), the cell size
+    the smallest (found by bisection) whose occupied cells number at most ``max_points``.
+
+    A random subset follows the points' density (surfaces seen close up and by many views carry
+    most of a dense cloud); this keeps every occupied region and thins only the dense ones.
+    Returns sorted int64 indices (all of them when P <= max_points)."""
+    n = xyz.shape[0]
+    if n <= max_points:
+        return np.arange(n, dtype=np.int64)
+    if max_points <= 0:
+        return np.zeros(0, dtype=np.int64)
+    pts = xyz.astype(np.float64)
+    lo_corner = pts.min(0)
+
+    def cells(size: float) -> np.ndarray:
+        ijk = np.floor((pts - lo_corner) / size).astype(np.int64)
+        dims = ijk.max(0) + 1
+        return np.unique((ijk[:, 0] * dims[1] + ijk[:, 1]) * dims[2] + ijk[:, 2], return_inverse=True)[1].ravel()
+
+    lo, hi = 0.0, float(np.ptp(pts, 0).max()) * 1.001 + 1e-12  # one cell holds everything at hi
+    best = cells(hi)
+    for _ in range(iterations):
+        mid = 0.5 * (lo + hi)
+        inverse = cells(mid)
+        if inverse.max() + 1 <= max_points:
+            hi, best = mid, inverse
+        else:
+            lo = mid
+    count = best.max() + 1
+    centroid = np.zeros((count, 3))
+    np.add.at(centroid, best, pts)
+    centroid /= np.bincount(best, minlength=count)[:, None]
+    dist = np.linalg.norm(pts - centroid[best], axis=1)
+    order = np.lexsort((dist, best))  # by cell, nearest to the cell's mean first
+    first = np.ones(n, dtype=bool)
+    first[1:] = best[order][1:] != best[order][:-1]
+    return np.sort(order[first]).astype(np.int64)
+
+
 # ----------------------------------------------------------------------------- dataparser
 
 
@@ -133,7 +175,10 @@ class Glob3rSplatDataParserConfig(Glob3rDataParserConfig):
     init_points: Literal["dense", "sparse"] = "dense"
     """Seed the Gaussians with dense_pc.ply when it exists (else sparse_pc.ply), or always sparse."""
     max_init_points: int | None = None
-    """Keep at most this many seed points (a fixed-seed random subset); None keeps all."""
+    """Keep at most this many seed points (chosen by ``init_subsample``); None keeps all."""
+    init_subsample: Literal["voxel", "random"] = "random"
+    """How ``max_init_points`` are chosen: one per voxel of a grid sized to fit the count
+    (``voxel_subsample``: spread over space), or a fixed-seed random subset (follows density)."""
 
 
 @dataclass
@@ -159,7 +204,10 @@ class Glob3rSplatDataParser(Glob3rDataParser):
         if cfg.max_init_points is not None and "points3D_xyz" in out.metadata:
             n = out.metadata["points3D_xyz"].shape[0]
             if n > cfg.max_init_points:
-                keep = torch.from_numpy(np.random.default_rng(0).permutation(n)[: cfg.max_init_points])
+                if cfg.init_subsample == "voxel":
+                    keep = torch.from_numpy(voxel_subsample(out.metadata["points3D_xyz"].numpy(), cfg.max_init_points))
+                else:
+                    keep = torch.from_numpy(np.random.default_rng(0).permutation(n)[: cfg.max_init_points])
                 out.metadata["points3D_xyz"] = out.metadata["points3D_xyz"][keep]
                 out.metadata["points3D_rgb"] = out.metadata["points3D_rgb"][keep]
         return out
@@ -245,6 +293,8 @@ class Glob3rSplatfactoModelConfig(SplatfactoModelConfig):
     _target: type = field(default_factory=lambda: Glob3rSplatfactoModel)
     depth_loss_mult: float = 0.1
     """Weight of the confidence-weighted L1 depth loss (0 = plain splatfacto)."""
+    depth_loss_type: Literal["absolute", "relative"] = "absolute"
+    """absolute: |D - D*| in scene units; relative: |D - D*| / D* (unitless)."""
     min_depth_confidence: float = 0.0
     """Pixels of confidence at or below this carry no depth loss."""
     normal_smoothness_mult: float = 0.0
@@ -391,7 +441,10 @@ class Glob3rSplatfactoModel(SplatfactoModel):
         loss_dict = super().get_loss_dict(outputs, batch, metrics_dict)
         if self.training and self.config.depth_loss_mult > 0:
             target, conf = self._depth_target(batch, tuple(outputs["expected_depth"].shape[:2]))
-            loss = confidence_weighted_depth_loss(outputs["expected_depth"], target, conf, self.config.min_depth_confidence)
+            loss = confidence_weighted_depth_loss(
+                outputs["expected_depth"], target, conf, self.config.min_depth_confidence,
+                relative=self.config.depth_loss_type == "relative",
+            )
             loss_dict["depth_loss"] = self.config.depth_loss_mult * loss
         if self.training and self.config.normal_smoothness_mult > 0:
             image = self.get_gt_img(batch["image"])[..., :3]

@@ -278,9 +278,11 @@ def _composite(
 
 
 def confidence_weighted_depth_loss(
-    depth: Tensor, target: Tensor, confidence: Tensor, min_confidence: float = 0.0
+    depth: Tensor, target: Tensor, confidence: Tensor, min_confidence: float = 0.0, relative: bool = False
 ) -> Tensor:
-    """sum(c * |depth - target|) / sum(c) over pixels with target > 0 and c > min_confidence.
+    """sum(c * |depth - target|) / sum(c) over pixels with target > 0 and c > min_confidence;
+    with ``relative``, sum(c * |depth - target| / target) / sum(c) (unitless: the same for any
+    scale of the scene, and each pixel weighted as the depth's error, which grows with depth).
 
     depth, target, confidence: (H, W, 1) (or any equal shape); target 0 = no depth. Returns a
     scalar (0 with no supervised pixel). Pixels of zero confidence contribute nothing, not even
@@ -296,6 +298,8 @@ def confidence_weighted_depth_loss(
     if total <= 0:
         return depth.sum() * 0.0
     residual = torch.where(weight > 0, (depth - target).abs(), torch.zeros_like(depth))
+    if relative:
+        residual = residual / torch.where(weight > 0, target, torch.ones_like(target))
     return (weight * residual).sum() / total
 
 

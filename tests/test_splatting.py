@@ -112,6 +112,24 @@ def test_depth_loss_ignores_zero_confidence_pixels():
     assert confidence_weighted_depth_loss(depth, target, torch.zeros_like(conf)).item() == 0.0
 
 
+def test_relative_depth_loss_does_not_depend_on_the_scene_scale():
+    torch.manual_seed(2)
+    target = torch.rand(6, 7, 1) + 0.5
+    depth = target * (1 + 0.1 * torch.randn(6, 7, 1))
+    conf = torch.rand(6, 7, 1)
+    conf[0] = 0.0
+    target[1, 1] = 0.0  # no depth: ignored (no division by zero)
+    rel = confidence_weighted_depth_loss(depth, target, conf, relative=True)
+    ok = (target > 0) & (conf > 0)
+    w = conf * ok
+    expected = (w * (depth - target).abs() / torch.where(ok, target, torch.ones_like(target))).sum() / w.sum()
+    assert torch.isfinite(rel) and rel.item() == pytest.approx(expected.item(), rel=1e-5)
+    # scaling the scene by 7 scales the absolute loss by 7 and leaves the relative one unchanged
+    absolute = confidence_weighted_depth_loss(depth, target, conf)
+    assert confidence_weighted_depth_loss(7 * depth, 7 * target, conf).item() == pytest.approx(7 * absolute.item(), rel=1e-5)
+    assert confidence_weighted_depth_loss(7 * depth, 7 * target, conf, relative=True).item() == pytest.approx(rel.item(), rel=1e-5)
+
+
 def test_normal_smoothness_is_zero_on_a_plane_and_positive_on_a_crease():
     H, W = 20, 24
     ys, xs = torch.meshgrid(torch.arange(H) + 0.5, torch.arange(W) + 0.5, indexing="ij")
@@ -230,3 +248,24 @@ def test_glob3r_splatfacto_trains_on_cpu_and_its_depth_error_falls(synthetic_out
     packed = run.pipeline.datamanager.cached_train[0]["depth_image"]
     assert packed.shape[-1] == 2 and set(np.unique(packed[..., 1].numpy())) <= {0.0, 1.0}
     assert bool((packed[..., 1] > 0).any()) and bool((packed[..., 1] == 0).any())
+
+
+def test_voxel_subsample_keeps_sparse_regions_that_a_random_subset_drops():
+    from glob3r_ns.configs.splatfacto import voxel_subsample
+
+    rng = np.random.default_rng(0)
+    cluster = rng.normal(0.0, 0.05, (20000, 3))  # a surface seen close up: most of a dense cloud
+    spread = np.c_[rng.uniform(2, 12, (200, 2)), np.zeros(200)]  # a wide region with few points
+    xyz = np.concatenate([cluster, spread]).astype(np.float32)
+    keep = voxel_subsample(xyz, 400)
+    assert 300 <= keep.size <= 400 and np.unique(keep).size == keep.size
+    assert np.all(np.diff(keep) > 0) and keep.max() < xyz.shape[0]
+    # every point of the wide region has a kept point within 1 unit (a random 400 keeps ~4 of them)
+    d = np.linalg.norm(spread[:, None] - xyz[keep][None], axis=-1).min(1)
+    assert np.mean(d < 1.0) >= 0.95, np.mean(d < 1.0)
+    random_keep = rng.permutation(xyz.shape[0])[:400]
+    d_random = np.linalg.norm(spread[:, None] - xyz[random_keep][None], axis=-1).min(1)
+    assert np.mean(d_random < 1.0) < 0.5
+    # the cluster still gets seeds, and nothing is dropped when the cap is not reached
+    assert np.sum(keep < cluster.shape[0]) >= 1
+    assert np.array_equal(voxel_subsample(xyz[:300], 400), np.arange(300))
