@@ -6,11 +6,14 @@ splatfacto's own config, copied at registration):
 - **Depth loss**: ``depth_loss_mult * sum(c |D - D*|) / sum(c)`` between the rendered expected
   depth D (gsplat render mode "RGB+ED") and the exported depth D*, weighted by the exported
   confidence c (``confidence/``, value / 65535; 1 where a depth map has no confidence map).
-  Pixels of zero confidence or without depth contribute nothing. Optional edge-aware
-  smoothness of the normals of the rendered depth (``normal_smoothness_mult``, 0 by default).
+  Pixels of zero confidence or without depth contribute nothing. ``depth_loss_type``
+  "relative" divides each residual by D* (unitless). Optional edge-aware smoothness of the
+  normals of the rendered depth (``normal_smoothness_mult``, 0 by default).
 - **Initialisation from the dense points**: ``OUT/dense_pc.ply`` when it exists (the MVS
   output, in the coordinates of ``sparse_pc.ply``), else ``sparse_pc.ply`` as splatfacto does
-  (``--pipeline.datamanager.dataparser.init-points sparse`` forces the sparse points).
+  (``--pipeline.datamanager.dataparser.init-points sparse`` forces the sparse points);
+  ``max_init_points`` caps the count, the kept points chosen by ``init_subsample`` (``voxel``:
+  one per cell of a grid sized to the cap, spread over space; ``random``: a fixed-seed subset).
 - **Any device**: the rasteriser is ``glob3r_ns.splatting.rasterize``: gsplat's CUDA kernels on a
   GPU, the plain-PyTorch reference on the CPU (small images only: tests, CPU benchmarks); the
   model code is the same. Stock splatfacto 1.1.5 cannot run on a CPU (it calls ``.cuda()``).
