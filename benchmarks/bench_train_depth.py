@@ -170,6 +170,13 @@ SPLAT_SIDES = {  # side: (seed points, depth loss on)
 }
 
 
+def _splat_defaults() -> tuple[str, str]:
+    """glob3r-splatfacto's shipped (depth_loss_type, init_subsample)."""
+    from glob3r_ns.configs.splatfacto import Glob3rSplatDataParserConfig, Glob3rSplatfactoModelConfig
+
+    return Glob3rSplatfactoModelConfig().depth_loss_type, Glob3rSplatDataParserConfig().init_subsample
+
+
 def run_splatfacto(split_json: Path, args, seed: int) -> dict[str, float]:
     """Test-view PSNR of each of ``args.splat_sides``: shipped (dense seeds + depth loss), no-loss
     (dense seeds, no depth loss), plain (sparse seeds, no depth loss); NaN for a side not run."""
@@ -264,7 +271,8 @@ def main() -> None:
     print(f"\n{args.num_train} train views, test [4::8], CPU, seeds {args.seeds}; "
           f"nerfacto 1/{args.downscale} images, {args.nerf_iters} it (depth_loss_mult {args.nerf_depth_mult}), "
           f"splatfacto 1/{args.splat_downscale} images, {args.splat_steps} steps, <= {args.max_points} seed points "
-          f"(depth_loss_mult {args.splat_depth_mult})")
+          f"chosen by init_subsample {_splat_defaults()[1]!r} (depth_loss_mult {args.splat_depth_mult}, "
+          f"depth_loss_type {_splat_defaults()[0]!r})")
     if "nerfacto" in args.methods:
         diffs = []
         print(f"nerfacto: {'set':28s} {'depth':>7s} {'plain':>7s} {'diff':>7s}")
