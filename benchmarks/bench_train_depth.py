@@ -14,8 +14,8 @@ settings; both sides of a pair use the same seed, the same iterations and the sa
   DS-NeRF ray-termination loss on our depth; nothing else differs, see
   ``configs/method_configs.py``) vs ``glob3r-nerfacto``, both with the small model of
   ``PsnrConfig.tiny``.
-- splatfacto: ``glob3r-splatfacto`` as shipped (seeded from ``dense_pc.ply``, confidence-weighted
-  depth loss) vs the same model without the depth loss (the same seeds, ``depth_loss_mult`` 0):
+- splatfacto: ``glob3r-splatfacto`` as shipped (seeded from ``dense_pc.ply`` plus the sparse points
+  far from it, confidence-weighted depth loss) vs the same model without the depth loss (the same seeds, ``depth_loss_mult`` 0):
   the issue's "with vs without the depth loss"; and (``--splat-sides`` with ``plain``, on by
   default) plain splatfacto on the same data (seeded from ``sparse_pc.ply``, no depth loss).
   Densification starts at splatfacto's step 500, so runs of fewer steps keep the seed count
@@ -163,18 +163,19 @@ def run_nerfacto(split_json: Path, args, seed: int) -> tuple[float, float]:
     return psnr[0], psnr[1]
 
 
-SPLAT_SIDES = {  # side: (seed points, depth loss on)
-    "shipped": ("dense", True),
-    "no-loss": ("dense", False),
+SPLAT_SIDES = {  # side: (seed points (None: the shipped dataparser's init_points), depth loss on)
+    "shipped": (None, True),
+    "no-loss": (None, False),
     "plain": ("sparse", False),
 }
 
 
-def _splat_defaults() -> tuple[str, str]:
-    """glob3r-splatfacto's shipped (depth_loss_type, init_subsample)."""
+def _splat_defaults() -> tuple[str, str, str]:
+    """glob3r-splatfacto's shipped (depth_loss_type, init_subsample, init_points)."""
     from glob3r_ns.configs.splatfacto import Glob3rSplatDataParserConfig, Glob3rSplatfactoModelConfig
 
-    return Glob3rSplatfactoModelConfig().depth_loss_type, Glob3rSplatDataParserConfig().init_subsample
+    dp = Glob3rSplatDataParserConfig()
+    return Glob3rSplatfactoModelConfig().depth_loss_type, dp.init_subsample, dp.init_points
 
 
 def run_splatfacto(split_json: Path, args, seed: int) -> dict[str, float]:
@@ -189,7 +190,9 @@ def run_splatfacto(split_json: Path, args, seed: int) -> dict[str, float]:
         cfg = splatfacto_config(split_json, depth_loss_mult=mult, steps=args.splat_steps,
                                 max_init_points=args.max_points, seed=seed)
         cfg.pipeline.datamanager.dataparser.downscale_factor = args.splat_downscale
-        cfg.pipeline.datamanager.dataparser.init_points = init
+        if init is not None:
+            cfg.pipeline.datamanager.dataparser.init_points = init
+        init = cfg.pipeline.datamanager.dataparser.init_points
         run = train_splatfacto(cfg)
         psnr[side] = float(np.mean(test_view_psnr(run.pipeline)))
         print(f"  splatfacto {side}: {init} seeds, depth_loss_mult {mult}: PSNR {psnr[side]:.2f}; "
@@ -271,7 +274,7 @@ def main() -> None:
     print(f"\n{args.num_train} train views, test [4::8], CPU, seeds {args.seeds}; "
           f"nerfacto 1/{args.downscale} images, {args.nerf_iters} it (depth_loss_mult {args.nerf_depth_mult}), "
           f"splatfacto 1/{args.splat_downscale} images, {args.splat_steps} steps, <= {args.max_points} seed points "
-          f"chosen by init_subsample {_splat_defaults()[1]!r} (depth_loss_mult {args.splat_depth_mult}, "
+          f"init_points {_splat_defaults()[2]!r}, chosen by init_subsample {_splat_defaults()[1]!r} (depth_loss_mult {args.splat_depth_mult}, "
           f"depth_loss_type {_splat_defaults()[0]!r})")
     if "nerfacto" in args.methods:
         diffs = []

@@ -10,8 +10,11 @@ splatfacto's own config, copied at registration):
   "relative" divides each residual by D* (unitless). Optional edge-aware smoothness of the
   normals of the rendered depth (``normal_smoothness_mult``, 0 by default).
 - **Initialisation from the dense points**: ``OUT/dense_pc.ply`` when it exists (the MVS
-  output, in the coordinates of ``sparse_pc.ply``), else ``sparse_pc.ply`` as splatfacto does
-  (``--pipeline.datamanager.dataparser.init-points sparse`` forces the sparse points);
+  output, in the coordinates of ``sparse_pc.ply``) plus the points of ``sparse_pc.ply`` that lie
+  far from every dense point (``far_from``: the regions where the dense depth has no confident
+  pixel, which dense seeds alone leave empty), else ``sparse_pc.ply`` as splatfacto does
+  (``--pipeline.datamanager.dataparser.init-points dense`` keeps the dense points only,
+  ``sparse`` forces the sparse points);
   ``max_init_points`` caps the count, the kept points chosen by ``init_subsample`` (``voxel``:
   one per cell of a grid sized to the cap, spread over space; ``random``: a fixed-seed subset).
 - **Any device**: the rasteriser is ``glob3r_ns.splatting.rasterize``: gsplat's CUDA kernels on a
@@ -59,6 +62,7 @@ __all__ = [
     "Glob3rSplatfactoModelConfig",
     "glob3r_splatfacto",
     "read_ply_points",
+    "far_from",
     "voxel_subsample",
 ]
 
@@ -167,6 +171,21 @@ def voxel_subsample(xyz: np.ndarray, max_points: int, iterations: int = 20) -> n
     return np.sort(order[first]).astype(np.int64)
 
 
+def far_from(points: np.ndarray, cloud: np.ndarray, factor: float = 2.0) -> np.ndarray:
+    """(P,) bool: which of the (P, 3) ``points`` lie farther than ``factor`` times the cloud's own
+    spacing (median over its points of the mean distance to their 3 nearest neighbours) from
+    every point of the (Q, 3) ``cloud``. Unitless: the threshold follows the cloud's density."""
+    from scipy.spatial import cKDTree
+
+    if points.shape[0] == 0:
+        return np.zeros(0, dtype=bool)
+    if cloud.shape[0] < 4:
+        return np.ones(points.shape[0], dtype=bool)
+    tree = cKDTree(cloud)
+    spacing = float(np.median(tree.query(cloud, k=4)[0][:, 1:].mean(1)))
+    return tree.query(points)[0] > factor * spacing
+
+
 # ----------------------------------------------------------------------------- dataparser
 
 
@@ -175,8 +194,10 @@ class Glob3rSplatDataParserConfig(Glob3rDataParserConfig):
     """glob3r-data whose seed points are the dense points (dense_pc.ply) when they exist."""
 
     _target: type = field(default_factory=lambda: Glob3rSplatDataParser)
-    init_points: Literal["dense", "sparse"] = "dense"
-    """Seed the Gaussians with dense_pc.ply when it exists (else sparse_pc.ply), or always sparse."""
+    init_points: Literal["dense+sparse", "dense", "sparse"] = "dense+sparse"
+    """Seeds when dense_pc.ply exists (else sparse_pc.ply): dense+sparse: the dense points plus
+    the sparse points far from every kept dense point (``far_from``: regions the dense depth
+    left without confident pixels); dense: the dense points only; sparse: sparse_pc.ply."""
     max_init_points: int | None = None
     """Keep at most this many seed points (chosen by ``init_subsample``); None keeps all."""
     init_subsample: Literal["voxel", "random"] = "random"
@@ -195,25 +216,40 @@ class Glob3rSplatDataParser(Glob3rDataParser):
         cfg = self.config
         data_dir = cfg.data.parent if cfg.data.suffix == ".json" else cfg.data
         dense = data_dir / DENSE_PLY
-        if cfg.load_3D_points and cfg.init_points == "dense" and dense.is_file():
+        meta = out.metadata
+        cap = cfg.max_init_points
+        if cfg.load_3D_points and cfg.init_points != "sparse" and dense.is_file():
             xyz, rgb = read_ply_points(dense)
             if xyz.shape[0] > 0:
                 transforms = cfg.data if cfg.data.suffix == ".json" else data_dir / "transforms.json"
-                out.metadata["points3D_xyz"] = self._to_parser_frame(xyz, out, transforms)
-                out.metadata["points3D_rgb"] = torch.from_numpy(rgb)
-                out.metadata["points3D_source"] = DENSE_PLY
-        elif "points3D_xyz" in out.metadata:
-            out.metadata["points3D_source"] = "sparse_pc.ply"
-        if cfg.max_init_points is not None and "points3D_xyz" in out.metadata:
-            n = out.metadata["points3D_xyz"].shape[0]
-            if n > cfg.max_init_points:
-                if cfg.init_subsample == "voxel":
-                    keep = torch.from_numpy(voxel_subsample(out.metadata["points3D_xyz"].numpy(), cfg.max_init_points))
-                else:
-                    keep = torch.from_numpy(np.random.default_rng(0).permutation(n)[: cfg.max_init_points])
-                out.metadata["points3D_xyz"] = out.metadata["points3D_xyz"][keep]
-                out.metadata["points3D_rgb"] = out.metadata["points3D_rgb"][keep]
+                xyz, rgb = self._to_parser_frame(xyz, out, transforms), torch.from_numpy(rgb)
+                xyz, rgb = self._subset(xyz, rgb, cap)
+                source = DENSE_PLY
+                if cfg.init_points == "dense+sparse" and "points3D_xyz" in meta:
+                    far = far_from(meta["points3D_xyz"].numpy(), xyz.numpy())
+                    extra_xyz, extra_rgb = meta["points3D_xyz"][far], meta["points3D_rgb"][far]
+                    if cap is not None:
+                        extra_xyz, extra_rgb = self._subset(extra_xyz, extra_rgb, cap)
+                        xyz, rgb = self._subset(xyz, rgb, cap - extra_xyz.shape[0])
+                    xyz, rgb = torch.cat([xyz, extra_xyz]), torch.cat([rgb, extra_rgb])
+                    source = f"{DENSE_PLY} + {extra_xyz.shape[0]} points of sparse_pc.ply"
+                meta["points3D_xyz"], meta["points3D_rgb"], meta["points3D_source"] = xyz, rgb, source
+                return out
+        if "points3D_xyz" in meta:
+            meta["points3D_source"] = "sparse_pc.ply"
+            meta["points3D_xyz"], meta["points3D_rgb"] = self._subset(meta["points3D_xyz"], meta["points3D_rgb"], cap)
         return out
+
+    def _subset(self, xyz: torch.Tensor, rgb: torch.Tensor, count: int | None) -> tuple[torch.Tensor, torch.Tensor]:
+        """At most ``count`` of the points (all with None), chosen by ``init_subsample``."""
+        n = xyz.shape[0]
+        if count is None or n <= count:
+            return xyz, rgb
+        if self.config.init_subsample == "voxel":
+            keep = torch.from_numpy(voxel_subsample(xyz.numpy(), count))
+        else:
+            keep = torch.from_numpy(np.random.default_rng(0).permutation(n)[:count])
+        return xyz[keep], rgb[keep]
 
     @staticmethod
     def _to_parser_frame(xyz: np.ndarray, out: DataparserOutputs, transforms: Path) -> torch.Tensor:

@@ -182,7 +182,7 @@ def test_dataparser_seeds_from_dense_points_in_the_sparse_points_frame(synthetic
     )
 
     out, _ = synthetic_out
-    dense = Glob3rSplatDataParserConfig(data=out).setup().get_dataparser_outputs("train")
+    dense = Glob3rSplatDataParserConfig(data=out, init_points="dense").setup().get_dataparser_outputs("train")
     sparse = Glob3rSplatDataParserConfig(data=out, init_points="sparse").setup().get_dataparser_outputs("train")
     assert dense.metadata["points3D_source"] == "dense_pc.ply"
     assert sparse.metadata["points3D_source"] == "sparse_pc.ply"
@@ -193,6 +193,42 @@ def test_dataparser_seeds_from_dense_points_in_the_sparse_points_frame(synthetic
     assert torch.allclose(again, sparse.metadata["points3D_xyz"], atol=1e-5)
     capped = Glob3rSplatDataParserConfig(data=out, max_init_points=50).setup().get_dataparser_outputs("train")
     assert capped.metadata["points3D_xyz"].shape[0] == 50
+
+
+def test_dense_seeds_are_completed_with_sparse_points_where_the_dense_cloud_is_empty(synthetic_out, tmp_path):
+    import shutil
+
+    from glob3r_ns.configs.splatfacto import Glob3rSplatDataParserConfig, read_ply_points
+    from glob3r_ns.evaluation.splat import write_binary_ply
+
+    out, _ = synthetic_out
+    cut = tmp_path / "out"
+    shutil.copytree(out, cut, symlinks=True)
+    xyz, rgb = read_ply_points(out / "dense_pc.ply")
+    half = xyz[:, 0] < np.median(xyz[:, 0])  # the dense depth misses one side of the scene
+    write_binary_ply(cut / "dense_pc.ply", xyz[half], rgb[half])
+
+    def seeds(**kw):
+        return Glob3rSplatDataParserConfig(data=cut, **kw).setup().get_dataparser_outputs("train").metadata
+
+    dense, sparse, both = seeds(init_points="dense"), seeds(init_points="sparse"), seeds()
+    D, S, B = (m["points3D_xyz"].numpy() for m in (dense, sparse, both))
+    added = B.shape[0] - D.shape[0]
+    assert both["points3D_source"] == f"dense_pc.ply + {added} points of sparse_pc.ply"
+    assert np.allclose(B[: D.shape[0]], D) and both["points3D_rgb"].shape[0] == B.shape[0]
+    # the added points are sparse points, all far from the dense cloud, most of them on the missing side
+    extra = B[D.shape[0]:]
+    assert np.abs(extra[:, None] - S[None]).sum(-1).min(1).max() < 1e-6
+    gap = np.linalg.norm(extra[:, None] - D[None], axis=-1).min(1)
+    nn = np.sort(np.linalg.norm(D[:, None] - D[None], axis=-1), 1)[:, 1:4].mean(1)
+    assert gap.min() > 2 * np.median(nn) - 1e-6
+    far_side = np.linalg.norm(S[:, None] - D[None], axis=-1).min(1) > 4 * np.median(nn)
+    assert far_side.sum() >= 5 and added >= far_side.sum()
+    # the full dense cloud leaves (almost) nothing to add; a cap holds for the union
+    full = Glob3rSplatDataParserConfig(data=out).setup().get_dataparser_outputs("train").metadata
+    assert full["points3D_xyz"].shape[0] - read_ply_points(out / "dense_pc.ply")[0].shape[0] <= 0.1 * S.shape[0]
+    capped = seeds(max_init_points=60)
+    assert capped["points3D_xyz"].shape[0] == 60 and "points of sparse_pc.ply" in capped["points3D_source"]
 
 
 def test_depth_maps_are_undistorted_like_the_image():
