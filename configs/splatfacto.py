@@ -6,11 +6,17 @@ splatfacto's own config, copied at registration):
 - **Depth loss**: ``depth_loss_mult * sum(c |D - D*|) / sum(c)`` between the rendered expected
   depth D (gsplat render mode "RGB+ED") and the exported depth D*, weighted by the exported
   confidence c (``confidence/``, value / 65535; 1 where a depth map has no confidence map).
-  Pixels of zero confidence or without depth contribute nothing. Optional edge-aware
-  smoothness of the normals of the rendered depth (``normal_smoothness_mult``, 0 by default).
+  Pixels of zero confidence or without depth contribute nothing. ``depth_loss_type``
+  "relative" divides each residual by D* (unitless). Optional edge-aware smoothness of the
+  normals of the rendered depth (``normal_smoothness_mult``, 0 by default).
 - **Initialisation from the dense points**: ``OUT/dense_pc.ply`` when it exists (the MVS
-  output, in the coordinates of ``sparse_pc.ply``), else ``sparse_pc.ply`` as splatfacto does
-  (``--pipeline.datamanager.dataparser.init-points sparse`` forces the sparse points).
+  output, in the coordinates of ``sparse_pc.ply``) plus the points of ``sparse_pc.ply`` that lie
+  far from every dense point (``far_from``: the regions where the dense depth has no confident
+  pixel, which dense seeds alone leave empty), else ``sparse_pc.ply`` as splatfacto does
+  (``--pipeline.datamanager.dataparser.init-points dense`` keeps the dense points only,
+  ``sparse`` forces the sparse points);
+  ``max_init_points`` caps the count, the kept points chosen by ``init_subsample`` (``voxel``:
+  one per cell of a grid sized to the cap, spread over space; ``random``: a fixed-seed subset).
 - **Any device**: the rasteriser is ``glob3r_ns.splatting.rasterize``: gsplat's CUDA kernels on a
   GPU, the plain-PyTorch reference on the CPU (small images only: tests, CPU benchmarks); the
   model code is the same. Stock splatfacto 1.1.5 cannot run on a CPU (it calls ``.cuda()``).
@@ -56,6 +62,8 @@ __all__ = [
     "Glob3rSplatfactoModelConfig",
     "glob3r_splatfacto",
     "read_ply_points",
+    "far_from",
+    "voxel_subsample",
 ]
 
 logger = logging.getLogger(__name__)
@@ -122,6 +130,62 @@ def read_ply_points(path: Path) -> tuple[np.ndarray, np.ndarray]:
     return xyz, rgb
 
 
+def voxel_subsample(xyz: np.ndarray, max_points: int, iterations: int = 20) -> np.ndarray:
+    """Indices of at most ``max_points`` of the (P, 3) points ``xyz`` spread evenly over space:
+    one point per cell of a cubic voxel grid (the point nearest its cell's mean), the cell size
+    the smallest (found by bisection) whose occupied cells number at most ``max_points``.
+
+    A random subset follows the points' density (surfaces seen close up and by many views carry
+    most of a dense cloud); this keeps every occupied region and thins only the dense ones.
+    Returns sorted int64 indices (all of them when P <= max_points)."""
+    n = xyz.shape[0]
+    if n <= max_points:
+        return np.arange(n, dtype=np.int64)
+    if max_points <= 0:
+        return np.zeros(0, dtype=np.int64)
+    pts = xyz.astype(np.float64)
+    lo_corner = pts.min(0)
+
+    def cells(size: float) -> np.ndarray:
+        ijk = np.floor((pts - lo_corner) / size).astype(np.int64)
+        dims = ijk.max(0) + 1
+        return np.unique((ijk[:, 0] * dims[1] + ijk[:, 1]) * dims[2] + ijk[:, 2], return_inverse=True)[1].ravel()
+
+    lo, hi = 0.0, float(np.ptp(pts, 0).max()) * 1.001 + 1e-12  # one cell holds everything at hi
+    best = cells(hi)
+    for _ in range(iterations):
+        mid = 0.5 * (lo + hi)
+        inverse = cells(mid)
+        if inverse.max() + 1 <= max_points:
+            hi, best = mid, inverse
+        else:
+            lo = mid
+    count = best.max() + 1
+    centroid = np.zeros((count, 3))
+    np.add.at(centroid, best, pts)
+    centroid /= np.bincount(best, minlength=count)[:, None]
+    dist = np.linalg.norm(pts - centroid[best], axis=1)
+    order = np.lexsort((dist, best))  # by cell, nearest to the cell's mean first
+    first = np.ones(n, dtype=bool)
+    first[1:] = best[order][1:] != best[order][:-1]
+    return np.sort(order[first]).astype(np.int64)
+
+
+def far_from(points: np.ndarray, cloud: np.ndarray, factor: float = 2.0) -> np.ndarray:
+    """(P,) bool: which of the (P, 3) ``points`` lie farther than ``factor`` times the cloud's own
+    spacing (median over its points of the mean distance to their 3 nearest neighbours) from
+    every point of the (Q, 3) ``cloud``. Unitless: the threshold follows the cloud's density."""
+    from scipy.spatial import cKDTree
+
+    if points.shape[0] == 0:
+        return np.zeros(0, dtype=bool)
+    if cloud.shape[0] < 4:
+        return np.ones(points.shape[0], dtype=bool)
+    tree = cKDTree(cloud)
+    spacing = float(np.median(tree.query(cloud, k=4)[0][:, 1:].mean(1)))
+    return tree.query(points)[0] > factor * spacing
+
+
 # ----------------------------------------------------------------------------- dataparser
 
 
@@ -130,10 +194,15 @@ class Glob3rSplatDataParserConfig(Glob3rDataParserConfig):
     """glob3r-data whose seed points are the dense points (dense_pc.ply) when they exist."""
 
     _target: type = field(default_factory=lambda: Glob3rSplatDataParser)
-    init_points: Literal["dense", "sparse"] = "dense"
-    """Seed the Gaussians with dense_pc.ply when it exists (else sparse_pc.ply), or always sparse."""
+    init_points: Literal["dense+sparse", "dense", "sparse"] = "dense+sparse"
+    """Seeds when dense_pc.ply exists (else sparse_pc.ply): dense+sparse: the dense points plus
+    the sparse points far from every kept dense point (``far_from``: regions the dense depth
+    left without confident pixels); dense: the dense points only; sparse: sparse_pc.ply."""
     max_init_points: int | None = None
-    """Keep at most this many seed points (a fixed-seed random subset); None keeps all."""
+    """Keep at most this many seed points (chosen by ``init_subsample``); None keeps all."""
+    init_subsample: Literal["voxel", "random"] = "random"
+    """How ``max_init_points`` are chosen: one per voxel of a grid sized to fit the count
+    (``voxel_subsample``: spread over space), or a fixed-seed random subset (follows density)."""
 
 
 @dataclass
@@ -147,22 +216,40 @@ class Glob3rSplatDataParser(Glob3rDataParser):
         cfg = self.config
         data_dir = cfg.data.parent if cfg.data.suffix == ".json" else cfg.data
         dense = data_dir / DENSE_PLY
-        if cfg.load_3D_points and cfg.init_points == "dense" and dense.is_file():
+        meta = out.metadata
+        cap = cfg.max_init_points
+        if cfg.load_3D_points and cfg.init_points != "sparse" and dense.is_file():
             xyz, rgb = read_ply_points(dense)
             if xyz.shape[0] > 0:
                 transforms = cfg.data if cfg.data.suffix == ".json" else data_dir / "transforms.json"
-                out.metadata["points3D_xyz"] = self._to_parser_frame(xyz, out, transforms)
-                out.metadata["points3D_rgb"] = torch.from_numpy(rgb)
-                out.metadata["points3D_source"] = DENSE_PLY
-        elif "points3D_xyz" in out.metadata:
-            out.metadata["points3D_source"] = "sparse_pc.ply"
-        if cfg.max_init_points is not None and "points3D_xyz" in out.metadata:
-            n = out.metadata["points3D_xyz"].shape[0]
-            if n > cfg.max_init_points:
-                keep = torch.from_numpy(np.random.default_rng(0).permutation(n)[: cfg.max_init_points])
-                out.metadata["points3D_xyz"] = out.metadata["points3D_xyz"][keep]
-                out.metadata["points3D_rgb"] = out.metadata["points3D_rgb"][keep]
+                xyz, rgb = self._to_parser_frame(xyz, out, transforms), torch.from_numpy(rgb)
+                xyz, rgb = self._subset(xyz, rgb, cap)
+                source = DENSE_PLY
+                if cfg.init_points == "dense+sparse" and "points3D_xyz" in meta:
+                    far = far_from(meta["points3D_xyz"].numpy(), xyz.numpy())
+                    extra_xyz, extra_rgb = meta["points3D_xyz"][far], meta["points3D_rgb"][far]
+                    if cap is not None:
+                        extra_xyz, extra_rgb = self._subset(extra_xyz, extra_rgb, cap)
+                        xyz, rgb = self._subset(xyz, rgb, cap - extra_xyz.shape[0])
+                    xyz, rgb = torch.cat([xyz, extra_xyz]), torch.cat([rgb, extra_rgb])
+                    source = f"{DENSE_PLY} + {extra_xyz.shape[0]} points of sparse_pc.ply"
+                meta["points3D_xyz"], meta["points3D_rgb"], meta["points3D_source"] = xyz, rgb, source
+                return out
+        if "points3D_xyz" in meta:
+            meta["points3D_source"] = "sparse_pc.ply"
+            meta["points3D_xyz"], meta["points3D_rgb"] = self._subset(meta["points3D_xyz"], meta["points3D_rgb"], cap)
         return out
+
+    def _subset(self, xyz: torch.Tensor, rgb: torch.Tensor, count: int | None) -> tuple[torch.Tensor, torch.Tensor]:
+        """At most ``count`` of the points (all with None), chosen by ``init_subsample``."""
+        n = xyz.shape[0]
+        if count is None or n <= count:
+            return xyz, rgb
+        if self.config.init_subsample == "voxel":
+            keep = torch.from_numpy(voxel_subsample(xyz.numpy(), count))
+        else:
+            keep = torch.from_numpy(np.random.default_rng(0).permutation(n)[:count])
+        return xyz[keep], rgb[keep]
 
     @staticmethod
     def _to_parser_frame(xyz: np.ndarray, out: DataparserOutputs, transforms: Path) -> torch.Tensor:
@@ -245,6 +332,8 @@ class Glob3rSplatfactoModelConfig(SplatfactoModelConfig):
     _target: type = field(default_factory=lambda: Glob3rSplatfactoModel)
     depth_loss_mult: float = 0.1
     """Weight of the confidence-weighted L1 depth loss (0 = plain splatfacto)."""
+    depth_loss_type: Literal["absolute", "relative"] = "absolute"
+    """absolute: |D - D*| in scene units; relative: |D - D*| / D* (unitless)."""
     min_depth_confidence: float = 0.0
     """Pixels of confidence at or below this carry no depth loss."""
     normal_smoothness_mult: float = 0.0
@@ -391,7 +480,10 @@ class Glob3rSplatfactoModel(SplatfactoModel):
         loss_dict = super().get_loss_dict(outputs, batch, metrics_dict)
         if self.training and self.config.depth_loss_mult > 0:
             target, conf = self._depth_target(batch, tuple(outputs["expected_depth"].shape[:2]))
-            loss = confidence_weighted_depth_loss(outputs["expected_depth"], target, conf, self.config.min_depth_confidence)
+            loss = confidence_weighted_depth_loss(
+                outputs["expected_depth"], target, conf, self.config.min_depth_confidence,
+                relative=self.config.depth_loss_type == "relative",
+            )
             loss_dict["depth_loss"] = self.config.depth_loss_mult * loss
         if self.training and self.config.normal_smoothness_mult > 0:
             image = self.get_gt_img(batch["image"])[..., :3]
