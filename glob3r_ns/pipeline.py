@@ -41,7 +41,7 @@ from glob3r_ns.intrinsics import (
 from glob3r_ns.loops import LoopConfig, LoopReport, average_rotations_with_loops, filter_loop_predictions
 from glob3r_ns.mvs import MVSConfig
 from glob3r_ns.positioning import PositioningConfig, global_positioning
-from glob3r_ns.refinement import RefineConfig, RefineResult, refine
+from glob3r_ns.refinement import RefineConfig, RefineResult, refine, triangulate_tracks
 from glob3r_ns.reregistration import ReregisterConfig, reregister
 from glob3r_ns.retrieval import (
     RetrievalConfig,
@@ -270,6 +270,51 @@ def _with_principal_point(ref: RefineResult, camera_of_image: np.ndarray, ba: BA
         return ref
     error = np.linalg.norm(res.residuals, axis=1)
     return replace(ref, poses=res.poses, cameras=res.cameras, points=res.points, reprojection_error=error)
+
+
+def _with_fine_tracks(ref: RefineResult, frontend, images: ImageSet, ref_config: RefineConfig, ba: BAConfig,
+                      principal_point: bool, config: PipelineConfig) -> RefineResult:
+    """``ref`` refined again with the frontend's fine observations added to its tracks
+    (``fine_tracks``: keypoints finer than the SIFT copy holds, matched between the registered
+    images by the refined geometry; the images and poses are those of ``ref``), with the
+    intrinsics ``ba`` frees (and the principal point as before when ``principal_point``); ``ref``
+    unchanged when there are none, or when the result leaves a registered image with fewer
+    inlier observations than an image needs or an implausible camera."""
+    coi = images.camera_of_image
+    new = frontend.fine_tracks(images, ref.poses, ref.cameras, coi, ref.tracks)
+    if new is None:
+        return ref
+    points = triangulate_tracks(ref.poses, ref.cameras, coi, new)
+    depth = np.einsum("oij,oj->oi", ref.poses.R[new.image_ids], points[new.point_ids])[:, 2]
+    depth += ref.poses.t[new.image_ids, 2]
+    ahead = np.isfinite(points).all(1) & (np.bincount(new.point_ids, depth <= 0, new.num_points) == 0)
+    new, old = new.subset_with_index(ahead[new.point_ids])
+    t = ref.tracks
+    tracks = Tracks(
+        np.r_[t.image_ids, new.image_ids],
+        np.r_[t.point_ids, new.point_ids + t.num_points],
+        np.r_[t.uv, new.uv],
+        np.r_[t.confidence, new.confidence],
+        t.num_points + new.num_points,
+    )
+    points = np.r_[ref.points, points[old]]
+    fine = refine(ref.poses, ref.cameras, coi, points, tracks, replace(ref_config, ba=ba))
+    if principal_point:
+        fine = _with_principal_point(fine, coi, ba, config.principal_point_max_offset)
+    registered = np.flatnonzero(fine.poses.registered)
+    counts = np.bincount(fine.tracks.image_ids, minlength=len(images))[registered]
+    problems = camera_problems(fine.cameras, config.intrinsics_selection)
+    if problems or counts.size == 0 or counts.min() < config.intrinsics_selection.min_observations:
+        logger.info("fine observations not used: %s", problems or f"an image keeps {counts.min()}")
+        return ref
+    logger.info(
+        "fine observations: %d of %d points (were %d of %d)",
+        fine.tracks.num_observations,
+        fine.tracks.num_points,
+        ref.tracks.num_observations,
+        ref.tracks.num_points,
+    )
+    return fine
 
 
 def _predict(frontend, images: ImageSet, window, keyframes: tuple[int, ...], cache: WindowCache | None):
@@ -639,6 +684,12 @@ def _run_pipeline(images: ImageSet, config: PipelineConfig, progress, executor: 
                 ref = _with_principal_point(
                     ref, images.camera_of_image, ba_pp, config.principal_point_max_offset
                 )
+        if hasattr(frontend, "fine_tracks"):
+            if images.known_cameras is not None:
+                ref = _with_fine_tracks(ref, frontend, images, ref_config, ref_config.ba, False, config)
+            else:
+                pp = config.refine_principal_point and "focal" in decision.freed
+                ref = _with_fine_tracks(ref, frontend, images, ref_config, ba_pp, pp, config)
         ref, lost = _unregister_unsupported(ref, images, config)
         warnings += [f"{images.names[i]} unregistered after refinement: {why}" for i, why in lost.items()]
     if config.reregistration.enabled and not np.all(ref.poses.registered):

@@ -11,6 +11,7 @@ from PIL import Image
 
 from glob3r_ns.evaluation.ground_truth import load_ground_truth
 from glob3r_ns.evaluation.metrics import pose_metrics
+from glob3r_ns.frontends.classical import ClassicalFrontendConfig
 from glob3r_ns.image_io import ImageLoadError, load_image_set
 from glob3r_ns.pipeline import PipelineConfig, ReconstructionError, reconstruct, run_pipeline
 from glob3r_ns.synthetic import SyntheticConfig, render_scene, write_scene
@@ -59,6 +60,24 @@ def test_synthetic_end_to_end_matches_truth(orbit, tmp_path):
         "bundle adjustment",
         "export",
     }
+
+
+def test_fine_observations_sharpen_the_focal(orbit):
+    """SIFT on a copy at half the working resolution (as the default 512 px copy of a 1024 px
+    image): the fine observations matched at working resolution for the final refinement give a
+    smaller focal error on the exact synthetic camera (measured 0.30 % without, 0.11 % with them)
+    and poses at least as accurate; every image stays registered."""
+    folder, _ = orbit
+    scores = {}
+    for fine in (None, 1.5):
+        frontend = ClassicalFrontendConfig(sift_max_side=160, fine_min_factor=fine)
+        result = reconstruct(folder / "images", None, PipelineConfig(depth=False, frontend=frontend))
+        scores[fine] = (_score(result, folder / "transforms.json"), result.reconstruction.tracks.num_observations)
+    (coarse, n_coarse), (fine, n_fine) = scores[None], scores[1.5]
+    assert coarse.num_registered == fine.num_registered == 14
+    assert n_fine > 2 * n_coarse, (n_coarse, n_fine)
+    assert fine.focal_error < 0.6 * coarse.focal_error and fine.focal_error < 0.002, (coarse, fine)
+    assert fine.auc5 >= coarse.auc5 - 0.005, (coarse, fine)
 
 
 def test_inputs_never_modified(orbit, tmp_path):

@@ -53,6 +53,13 @@ it is dropped even so, and the smaller group goes unregistered instead of being 
 Speed: SIFT runs on a grey copy of at most ``sift_max_side`` pixels per side, cropped to the box
 of non-uniform pixels (a rendered object on a plain background costs only its own area); the
 homography is fitted only for low-parallax pairs.
+
+Fine observations (``fine_tracks``, for the final refinement): the copy cannot hold keypoints
+finer than SIFT's finest scale times its downscaling factor, and those are the best localised
+ones. Once the poses are refined, SIFT runs on the working-resolution image of each registered
+image, its keypoints below that scale are matched between the images that share the most refined
+points, and the matches the refined epipolar geometry confirms become new tracks beside the
+existing ones. The match graph, hence which images register and how, is left as it is.
 """
 
 from __future__ import annotations
@@ -68,9 +75,11 @@ import torch
 
 from glob3r_ns import two_view
 from glob3r_ns.calibration import estimate_shared_focal
-from glob3r_ns.geometry import project_to_so3
+from glob3r_ns.bundle_adjustment import _pairs_within_groups
+from glob3r_ns.geometry import pixels_to_rays, project_to_so3, skew
 from glob3r_ns.spill import SpillStore
-from glob3r_ns.types import FramePrior, ImageSet, PairMatches, Window, WindowPrediction
+from glob3r_ns.tracks import build_tracks
+from glob3r_ns.types import Cameras, FramePrior, ImageSet, PairMatches, Poses, Tracks, Window, WindowPrediction
 from glob3r_ns.view_graph import closure_check, rotation_cycle_filter
 from glob3r_ns.windows import select_keyframes
 
@@ -169,6 +178,18 @@ class ClassicalFrontendConfig:
     default_focal_factor: float = 1.2
     """Focal prior (times max(width, height), COLMAP's 1.2): used when a camera has no verified pair
     to calibrate from, and as the weak prior of self-calibration (``calibration`` module)."""
+    fine_min_factor: float | None = 1.5
+    """Fine observations for the final refinement (``fine_tracks``): where the working resolution
+    is at least this many times the SIFT copy (per side), SIFT runs again on the working-resolution
+    image, and its features are matched between the images that share the most refined points and
+    kept where the refined epipolar geometry agrees. The copy's finest keypoints have a scale of
+    0.8 px of the copy (OpenCV doubles it), this factor times that at working resolution: below
+    1.5 the second extraction costs more than its finer keypoints give. None: never."""
+    fine_partners: int = 4
+    """Fine observations: each image is matched with at most this many partners (those it shares
+    the most refined points with, at least ``min_inliers``)."""
+    fine_features: int = 1000
+    """Fine observations: most fine features per image (strongest kept)."""
     device: str = "cpu"
     """Torch device for descriptor matching."""
     max_resident_features: int | None = 256
@@ -281,6 +302,33 @@ def extract_features(image: np.ndarray, config: ClassicalFrontendConfig) -> tupl
     # so scaling the image scales coordinates by the same factor.
     pts = np.array([kps[k].pt for k in order], dtype=np.float64) + (x0, y0)
     return (pts + 0.5) * back, _rootsift(desc[order])
+
+
+def extract_fine_features(image: np.ndarray, config: ClassicalFrontendConfig) -> tuple[np.ndarray, np.ndarray]:
+    """The SIFT features of one (H, W, 3) uint8 RGB image that its SIFT copy (``sift_max_side``)
+    cannot hold: SIFT on the working-resolution image, the keypoints whose scale is below the
+    finest the copy can have (SIFT's finest scale, the same in pixels of any image it runs on,
+    times the copy's downscaling factor), strongest first, at most ``fine_features``. Same layout
+    as ``extract_features``; empty when the copy is the working resolution."""
+    grey = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
+    h, w = grey.shape
+    empty = np.zeros((0, 2)), np.zeros((0, 128), np.float32)
+    side = config.sift_max_side
+    if side is None or max(h, w) <= side:
+        return empty
+    factor = min(w / round(w * side / max(h, w)), h / round(h * side / max(h, w)))
+    key = (config.max_features, config.contrast_threshold)
+    if key not in _SIFT:
+        _SIFT[key] = cv2.SIFT_create(nfeatures=key[0], contrastThreshold=key[1])
+    x0, y0, x1, y1 = _textured_box(grey)
+    kps, desc = _SIFT[key].detectAndCompute(np.ascontiguousarray(grey[y0:y1, x0:x1]), None)
+    if desc is None or len(kps) == 0:
+        return empty
+    size = np.array([k.size for k in kps])
+    fine = np.flatnonzero(size < size.min() * factor)
+    order = fine[np.argsort([-kps[k].response for k in fine], kind="stable")][: config.fine_features]
+    pts = np.array([kps[k].pt for k in order], dtype=np.float64).reshape(-1, 2) + (x0, y0)
+    return pts + 0.5, _rootsift(desc[order])
 
 
 class ClassicalFrontend:
@@ -775,6 +823,82 @@ class ClassicalFrontend:
             logger.debug("closure check: dropped %s, added %s", sorted(drop), sorted(added))
         kept = [m for m in matches if (min(m.i, m.j), max(m.i, m.j)) not in drop]
         return kept + [found[k] for k in sorted(added) if k not in rejected]
+
+    # ---- fine observations for the final refinement ----------------------------------------
+    def fine_tracks(
+        self, images: ImageSet, poses: Poses, cameras: Cameras, camera_of_image: np.ndarray, tracks: Tracks
+    ) -> Tracks | None:
+        """New tracks of the registered images' fine features (``extract_fine_features``: finer
+        than the SIFT copy can hold), matched by the refined geometry; None when the option
+        (``fine_min_factor``) is off or some registered image is less than that factor larger
+        than its copy, or nothing matched.
+
+        poses, cameras: the refined reconstruction; tracks: its observations, which pick the pairs:
+        those of registered images that share at least ``min_inliers`` points (each image's
+        ``fine_partners`` best). Each pair is matched (mutual nearest neighbours and ratio test) and
+        its matches kept within ``ransac_threshold_px`` (Sampson distance) of the epipolar geometry
+        of ``poses`` and ``cameras``. Returned tracks are indexed on their own (points from 0).
+        """
+        cfg = self.config
+        if cfg.fine_min_factor is None or cfg.sift_max_side is None:
+            return None
+        reg = np.flatnonzero(poses.registered)
+        if any(max(images.size(int(i))) < cfg.fine_min_factor * cfg.sift_max_side for i in reg):
+            return None
+        on = np.asarray(poses.registered, bool)[tracks.image_ids]
+        obs_img, obs_pt = tracks.image_ids[on], tracks.point_ids[on]
+        order = np.argsort(obs_pt, kind="stable")
+        a, b = _pairs_within_groups(order, obs_pt[order])
+        ia, ib = obs_img[a], obs_img[b]
+        n = len(images)
+        key, count = np.unique(np.minimum(ia, ib) * n + np.maximum(ia, ib), return_counts=True)
+        ok = count >= cfg.min_inliers
+        key, count = key[ok], count[ok]
+        chosen: set[int] = set()
+        for f in reg:
+            mine = np.flatnonzero((key // n == f) | (key % n == f))
+            chosen.update(key[mine[np.argsort(-count[mine], kind="stable")[: cfg.fine_partners]]].tolist())
+        if not chosen:
+            return None
+        feats: dict[int, Features] = {}
+        for f in sorted({int(k) // n for k in chosen} | {int(k) % n for k in chosen}):
+            uv, desc = extract_fine_features(images.images[f], cfg)
+            feats[f] = Features(uv, torch.from_numpy(desc).to(cfg.device))
+        matches: list[PairMatches] = []
+        for k in sorted(chosen):
+            i, j = int(k) // n, int(k) % n
+            ids_i, ids_j, conf = self._putative(feats[i], feats[j])
+            if ids_i.shape[0] < cfg.min_inliers:
+                continue
+            ci, cj = int(camera_of_image[i]), int(camera_of_image[j])
+            xi = pixels_to_rays(feats[i].uv[ids_i], cameras.params[ci])
+            xj = pixels_to_rays(feats[j].uv[ids_j], cameras.params[cj])
+            R_ji = poses.R[j] @ poses.R[i].T
+            t_ji = poses.t[j] - R_ji @ poses.t[i]
+            E = skew(t_ji) @ R_ji
+            f_px = 0.5 * (cameras.params[ci, 0] + cameras.params[cj, 0])
+            d = two_view.sampson_error(E, xi[:, :2] / xi[:, 2:], xj[:, :2] / xj[:, 2:]) * f_px
+            keep = d <= cfg.ransac_threshold_px
+            if int(keep.sum()) < cfg.min_inliers:
+                continue
+            matches.append(
+                PairMatches(
+                    i=i,
+                    j=j,
+                    kp_i=ids_i[keep].astype(np.int64),
+                    kp_j=ids_j[keep].astype(np.int64),
+                    uv_i=feats[i].uv[ids_i[keep]],
+                    uv_j=feats[j].uv[ids_j[keep]],
+                    confidence=conf[keep],
+                    R_ji=R_ji,
+                    t_ji=t_ji / max(np.linalg.norm(t_ji), 1e-12),
+                    num_inliers=int(keep.sum()),
+                )
+            )
+        if not matches:
+            return None
+        logger.debug("fine observations: %d of %d pairs matched", len(matches), len(chosen))
+        return build_tracks([WindowPrediction(Window(-1, tuple(int(i) for i in reg)), (), matches)], n)
 
     # ---- keyframes ------------------------------------------------------------------------
     def coverage(self, images: ImageSet, frame: int, keyframes: tuple[int, ...]) -> float:
