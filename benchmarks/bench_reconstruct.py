@@ -12,9 +12,10 @@ Fairness: every method runs in a fresh subprocess on the same image files, uncal
 shared camera of unknown focal, with 2 CPU threads. The clock starts after the method's imports
 (the COLMAP workers never import torch, so their time and peak memory do not include it; ours are
 charged for nothing before reading the first image either). Feature budgets: ours 2000 SIFT
-features per image on a copy of at most 512 px (``ClassicalFrontendConfig``), COLMAP 8192 SIFT
-features at up to 3200 px with exhaustive matching (its defaults). Dense depth is not computed
-for ours here (COLMAP computes none either).
+features per image on a copy of at most 512 px for matching, and up to 1000 features finer than
+that copy holds at working resolution for the final refinement (``ClassicalFrontendConfig``
+``fine_*``), COLMAP 8192 SIFT features at up to 3200 px with exhaustive matching (its defaults).
+Dense depth is not computed for ours here (COLMAP computes none either).
 
 Scores: registration, AUC@30 and AUC@5 (max of relative-rotation and translation-direction error
 over all pairs, unregistered images counting as failures), RRA@1, RTA@1, focal error. Ends with

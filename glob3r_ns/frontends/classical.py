@@ -190,6 +190,10 @@ class ClassicalFrontendConfig:
     the most refined points with, at least ``min_inliers``)."""
     fine_features: int = 1000
     """Fine observations: most fine features per image (strongest kept)."""
+    fine_min_views: int = 3
+    """Fine observations: a fine track is kept only when it is seen in at least this many images.
+    A two-view match is checked by the epipolar line alone, which a wrong match along the line
+    (repeated structure) passes and triangulates without a residual; a third view checks it."""
     device: str = "cpu"
     """Torch device for descriptor matching."""
     max_resident_features: int | None = 256
@@ -898,7 +902,8 @@ class ClassicalFrontend:
         if not matches:
             return None
         logger.debug("fine observations: %d of %d pairs matched", len(matches), len(chosen))
-        return build_tracks([WindowPrediction(Window(-1, tuple(int(i) for i in reg)), (), matches)], n)
+        tracks = build_tracks([WindowPrediction(Window(-1, tuple(int(i) for i in reg)), (), matches)], n)
+        return tracks.subset(tracks.track_lengths()[tracks.point_ids] >= cfg.fine_min_views)
 
     # ---- keyframes ------------------------------------------------------------------------
     def coverage(self, images: ImageSet, frame: int, keyframes: tuple[int, ...]) -> float:
