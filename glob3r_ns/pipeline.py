@@ -41,7 +41,7 @@ from glob3r_ns.intrinsics import (
 from glob3r_ns.loops import LoopConfig, LoopReport, average_rotations_with_loops, filter_loop_predictions
 from glob3r_ns.mvs import MVSConfig
 from glob3r_ns.positioning import PositioningConfig, global_positioning
-from glob3r_ns.refinement import RefineConfig, RefineResult, refine, triangulate_tracks
+from glob3r_ns.refinement import RefineConfig, RefineResult, refine, triangulate_tracks, triangulation_angles_deg
 from glob3r_ns.reregistration import ReregisterConfig, reregister
 from glob3r_ns.retrieval import (
     RetrievalConfig,
@@ -291,6 +291,16 @@ def _with_fine_tracks(ref: RefineResult, frontend, images: ImageSet, ref_config:
     depth += ref.poses.t[new.image_ids, 2]
     ahead = np.isfinite(points).all(1) & (np.bincount(new.point_ids, depth <= 0, new.num_points) == 0)
     new, old = new.subset_with_index(ahead[new.point_ids])
+    # the new observations are filtered as the refinement's last round filters (reprojection
+    # error, triangulation angle) against the refined cameras, which stay where they are: another
+    # round of filtering and re-triangulation of the old tracks moves weakly held views (measured on
+    # nerf_synthetic_lego: AUC@30 0.798 -> 0.776 with the old tracks alone)
+    if ref_config.max_error_px:
+        probe = bundle_adjust(ref.poses, ref.cameras, coi, points[old], new, replace(ba, max_iterations=0))
+        new = new.subset(np.linalg.norm(probe.residuals, axis=1) <= ref_config.max_error_px[-1])
+    points = triangulate_tracks(ref.poses, ref.cameras, coi, new)
+    wide = triangulation_angles_deg(points, ref.poses, new) >= ref_config.min_triangulation_angle_deg
+    new, old = new.subset_with_index(wide[new.point_ids])
     t = ref.tracks
     tracks = Tracks(
         np.r_[t.image_ids, new.image_ids],
@@ -300,7 +310,7 @@ def _with_fine_tracks(ref: RefineResult, frontend, images: ImageSet, ref_config:
         t.num_points + new.num_points,
     )
     points = np.r_[ref.points, points[old]]
-    fine = refine(ref.poses, ref.cameras, coi, points, tracks, replace(ref_config, ba=ba))
+    fine = refine(ref.poses, ref.cameras, coi, points, tracks, replace(ref_config, ba=ba, max_error_px=()))
     if principal_point:
         fine = _with_principal_point(fine, coi, ba, config.principal_point_max_offset)
     registered = np.flatnonzero(fine.poses.registered)
