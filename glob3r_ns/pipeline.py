@@ -41,7 +41,13 @@ from glob3r_ns.intrinsics import (
 from glob3r_ns.loops import LoopConfig, LoopReport, average_rotations_with_loops, filter_loop_predictions
 from glob3r_ns.mvs import MVSConfig
 from glob3r_ns.positioning import PositioningConfig, global_positioning
-from glob3r_ns.refinement import RefineConfig, RefineResult, refine, triangulate_tracks, triangulation_angles_deg
+from glob3r_ns.refinement import (
+    RefineConfig,
+    RefineResult,
+    refine,
+    triangulate_tracks,
+    triangulation_angles_deg,
+)
 from glob3r_ns.reregistration import ReregisterConfig, reregister
 from glob3r_ns.retrieval import (
     RetrievalConfig,
@@ -272,8 +278,15 @@ def _with_principal_point(ref: RefineResult, camera_of_image: np.ndarray, ba: BA
     return replace(ref, poses=res.poses, cameras=res.cameras, points=res.points, reprojection_error=error)
 
 
-def _with_fine_tracks(ref: RefineResult, frontend, images: ImageSet, ref_config: RefineConfig, ba: BAConfig,
-                      principal_point: bool, config: PipelineConfig) -> RefineResult:
+def _with_fine_tracks(
+    ref: RefineResult,
+    frontend,
+    images: ImageSet,
+    ref_config: RefineConfig,
+    ba: BAConfig,
+    principal_point: bool,
+    config: PipelineConfig,
+) -> RefineResult:
     """``ref`` refined again with the frontend's fine observations added to its tracks
     (``fine_tracks``: keypoints finer than the SIFT copy holds, matched between the registered
     images by the refined geometry; the images and poses are those of ``ref``), with the

@@ -72,7 +72,10 @@ def test_fine_observations_sharpen_the_focal(orbit):
     for fine in (None, 1.5):
         frontend = ClassicalFrontendConfig(sift_max_side=160, fine_min_factor=fine)
         result = reconstruct(folder / "images", None, PipelineConfig(depth=False, frontend=frontend))
-        scores[fine] = (_score(result, folder / "transforms.json"), result.reconstruction.tracks.num_observations)
+        scores[fine] = (
+            _score(result, folder / "transforms.json"),
+            result.reconstruction.tracks.num_observations,
+        )
     (coarse, n_coarse), (fine, n_fine) = scores[None], scores[1.5]
     assert coarse.num_registered == fine.num_registered == 14
     assert n_fine > 2 * n_coarse, (n_coarse, n_fine)

@@ -74,12 +74,21 @@ import numpy as np
 import torch
 
 from glob3r_ns import two_view
-from glob3r_ns.calibration import estimate_shared_focal
 from glob3r_ns.bundle_adjustment import _pairs_within_groups
+from glob3r_ns.calibration import estimate_shared_focal
 from glob3r_ns.geometry import pixels_to_rays, project_to_so3, skew
 from glob3r_ns.spill import SpillStore
 from glob3r_ns.tracks import build_tracks
-from glob3r_ns.types import Cameras, FramePrior, ImageSet, PairMatches, Poses, Tracks, Window, WindowPrediction
+from glob3r_ns.types import (
+    Cameras,
+    FramePrior,
+    ImageSet,
+    PairMatches,
+    Poses,
+    Tracks,
+    Window,
+    WindowPrediction,
+)
 from glob3r_ns.view_graph import closure_check, rotation_cycle_filter
 from glob3r_ns.windows import select_keyframes
 
@@ -308,7 +317,9 @@ def extract_features(image: np.ndarray, config: ClassicalFrontendConfig) -> tupl
     return (pts + 0.5) * back, _rootsift(desc[order])
 
 
-def extract_fine_features(image: np.ndarray, config: ClassicalFrontendConfig) -> tuple[np.ndarray, np.ndarray]:
+def extract_fine_features(
+    image: np.ndarray, config: ClassicalFrontendConfig
+) -> tuple[np.ndarray, np.ndarray]:
     """The SIFT features of one (H, W, 3) uint8 RGB image that its SIFT copy (``sift_max_side``)
     cannot hold: SIFT on the working-resolution image, the keypoints whose scale is below the
     finest the copy can have (SIFT's finest scale, the same in pixels of any image it runs on,
