@@ -292,9 +292,7 @@ def _with_fine_tracks(
     images by the refined geometry; the images and poses are those of ``ref``), with the
     intrinsics ``ba`` frees (and the principal point as before when ``principal_point``); ``ref``
     unchanged when there are none, or when the result leaves a registered image with fewer
-    inlier observations than an image needs or an implausible camera, or when more than
-    ``free_inlier_tolerance`` of ``ref``'s observations no longer fit (the new observations then
-    disagree with those that placed the images)."""
+    observations than an image needs or an implausible camera."""
     coi = images.camera_of_image
     new = frontend.fine_tracks(images, ref.poses, ref.cameras, coi, ref.tracks)
     if new is None:
@@ -329,22 +327,15 @@ def _with_fine_tracks(
     registered = np.flatnonzero(fine.poses.registered)
     counts = np.bincount(fine.tracks.image_ids, minlength=len(images))[registered]
     problems = camera_problems(fine.cameras, config.intrinsics_selection)
-    # the earlier observations must still fit: fine observations that pull the model away from
-    # them (a weakly held view sliding on the new points) disagree with what placed the images
-    kept = int(np.sum(fine.point_index[fine.tracks.point_ids] < t.num_points))
-    tolerance = config.intrinsics_selection.free_inlier_tolerance
-    if kept < (1.0 - tolerance) * t.num_observations:
-        problems = problems + [f"{kept} of the {t.num_observations} earlier observations still fit"]
     if problems or counts.size == 0 or counts.min() < config.intrinsics_selection.min_observations:
         logger.info("fine observations not used: %s", problems or f"an image keeps {counts.min()}")
         return ref
     logger.info(
-        "fine observations: %d of %d points (were %d of %d; %d of them still fit)",
+        "fine observations: %d of %d points (were %d of %d)",
         fine.tracks.num_observations,
         fine.tracks.num_points,
         t.num_observations,
         t.num_points,
-        kept,
     )
     return fine
 
