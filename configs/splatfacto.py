@@ -60,9 +60,9 @@ __all__ = [
     "Glob3rSplatDataset",
     "Glob3rSplatfactoModel",
     "Glob3rSplatfactoModelConfig",
+    "far_from",
     "glob3r_splatfacto",
     "read_ply_points",
-    "far_from",
     "voxel_subsample",
 ]
 

@@ -199,6 +199,7 @@ def test_dense_seeds_are_completed_with_sparse_points_where_the_dense_cloud_is_e
     import shutil
 
     from glob3r_ns.configs.splatfacto import Glob3rSplatDataParserConfig, read_ply_points
+
     from glob3r_ns.evaluation.splat import write_binary_ply
 
     out, _ = synthetic_out
