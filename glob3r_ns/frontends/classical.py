@@ -54,7 +54,7 @@ Speed: SIFT runs on a grey copy of at most ``sift_max_side`` pixels per side, cr
 of non-uniform pixels (a rendered object on a plain background costs only its own area); the
 homography is fitted only for low-parallax pairs.
 
-Fine observations (``fine_tracks``, for the final refinement): the copy cannot hold keypoints
+Fine observations (``fine_tracks``, for the final refinement; opt-in, ``fine_min_factor``): the copy cannot hold keypoints
 finer than SIFT's finest scale times its downscaling factor, and those are the best localised
 ones. Once the poses are refined, SIFT runs on the working-resolution image of each registered
 image, its keypoints below that scale are matched between the images that share the most refined
@@ -187,13 +187,17 @@ class ClassicalFrontendConfig:
     default_focal_factor: float = 1.2
     """Focal prior (times max(width, height), COLMAP's 1.2): used when a camera has no verified pair
     to calibrate from, and as the weak prior of self-calibration (``calibration`` module)."""
-    fine_min_factor: float | None = 1.5
-    """Fine observations for the final refinement (``fine_tracks``): where the working resolution
+    fine_min_factor: float | None = None
+    """Fine observations for the final refinement (``fine_tracks``; off by default, 1.5 turns them
+    on): where the working resolution
     is at least this many times the SIFT copy (per side), SIFT runs again on the working-resolution
     image, and its features are matched between the images that share the most refined points and
     kept where the refined epipolar geometry agrees. The copy's finest keypoints have a scale of
     0.8 px of the copy (OpenCV doubles it), this factor times that at working resolution: below
-    1.5 the second extraction costs more than its finer keypoints give. None: never."""
+    1.5 the second extraction costs more than its finer keypoints give. None: never. Measured on
+    the posed sets (README, Benchmarks): focal errors fall on six of them (dtu 0.37 -> 0.15 %), but
+    the whole run takes 1.5-2.3x as long where it runs, past half of COLMAP's time on four sets,
+    so it is not yet the default."""
     fine_partners: int = 4
     """Fine observations: each image is matched with at most this many partners (those it shares
     the most refined points with, at least ``min_inliers``)."""
