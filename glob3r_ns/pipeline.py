@@ -47,6 +47,7 @@ from glob3r_ns.refinement import (
     RefineConfig,
     RefineResult,
     refine,
+    reprojection_errors,
     triangulate_tracks,
     triangulation_angles_deg,
 )
@@ -309,8 +310,8 @@ def _with_fine_tracks(
     # round of filtering and re-triangulation of the old tracks moves weakly held views (measured on
     # nerf_synthetic_lego: AUC@30 0.798 -> 0.776 with the old tracks alone)
     if ref_config.max_error_px:
-        probe = bundle_adjust(ref.poses, ref.cameras, coi, points[old], new, replace(ba, max_iterations=0))
-        new = new.subset(np.linalg.norm(probe.residuals, axis=1) <= ref_config.max_error_px[-1])
+        error = reprojection_errors(ref.poses, ref.cameras, coi, points[old], new, ba)
+        new = new.subset(error <= ref_config.max_error_px[-1])
     points = triangulate_tracks(ref.poses, ref.cameras, coi, new)
     wide = triangulation_angles_deg(points, ref.poses, new) >= ref_config.min_triangulation_angle_deg
     new, old = new.subset_with_index(wide[new.point_ids])

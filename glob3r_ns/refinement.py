@@ -22,7 +22,14 @@ from glob3r_ns.bundle_adjustment import BAConfig, BAResult, _pairs_within_groups
 from glob3r_ns.geometry import pixels_to_rays
 from glob3r_ns.types import Cameras, Poses, Tracks
 
-__all__ = ["RefineConfig", "RefineResult", "refine", "triangulate_tracks", "triangulation_angles_deg"]
+__all__ = [
+    "RefineConfig",
+    "RefineResult",
+    "refine",
+    "reprojection_errors",
+    "triangulate_tracks",
+    "triangulation_angles_deg",
+]
 
 log = logging.getLogger(__name__)
 
@@ -180,11 +187,11 @@ def refine(
         poses, cameras, points = res.poses, res.cameras, res.points
         err = np.linalg.norm(res.residuals, axis=1)
     else:
-        err = _errors(poses, cameras, camera_of_image, points, tracks, config.ba)
+        err = reprojection_errors(poses, cameras, camera_of_image, points, tracks, config.ba)
     return RefineResult(poses, cameras, points, tracks, err, point_index, rounds)
 
 
-def _errors(poses, cameras, camera_of_image, points, tracks, ba: BAConfig) -> np.ndarray:
+def reprojection_errors(poses, cameras, camera_of_image, points, tracks, ba: BAConfig) -> np.ndarray:
     """(O,) reprojection errors in pixels without changing anything (a zero-iteration BA)."""
     res = bundle_adjust(poses, cameras, camera_of_image, points, tracks, replace(ba, max_iterations=0))
     return np.linalg.norm(res.residuals, axis=1)

@@ -66,7 +66,7 @@ from __future__ import annotations
 
 import functools
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Literal
 
 import cv2
@@ -76,7 +76,7 @@ import torch
 from glob3r_ns import two_view
 from glob3r_ns.bundle_adjustment import _pairs_within_groups
 from glob3r_ns.calibration import estimate_shared_focal
-from glob3r_ns.geometry import pixels_to_rays, project_to_so3, skew
+from glob3r_ns.geometry import project_to_so3, relative_pose
 from glob3r_ns.spill import SpillStore
 from glob3r_ns.tracks import build_tracks
 from glob3r_ns.types import (
@@ -89,7 +89,7 @@ from glob3r_ns.types import (
     Window,
     WindowPrediction,
 )
-from glob3r_ns.view_graph import closure_check, rotation_cycle_filter
+from glob3r_ns.view_graph import closure_check, epipolar_error_px, rotation_cycle_filter
 from glob3r_ns.windows import select_keyframes
 
 __all__ = ["ClassicalFrontend", "ClassicalFrontendConfig", "Features", "PairGeometry"]
@@ -295,29 +295,41 @@ def _parallax_deg(R: np.ndarray, xi: np.ndarray, xj: np.ndarray) -> np.ndarray:
 _SIFT: dict[tuple[int, float], cv2.SIFT] = {}
 
 
+def _copy_size(w: int, h: int, side: int) -> tuple[int, int]:
+    """(width, height) of the SIFT copy of a w x h image whose longer side is above ``side``."""
+    scale = side / max(h, w)
+    return round(w * scale), round(h * scale)
+
+
+def _detect(grey: np.ndarray, config: ClassicalFrontendConfig) -> tuple[list, np.ndarray | None, tuple[int, int]]:
+    """OpenCV SIFT keypoints and descriptors of a grey image's textured box (``_textured_box``),
+    and the box's offset (x0, y0) in the image."""
+    key = (config.max_features, config.contrast_threshold)
+    if key not in _SIFT:
+        _SIFT[key] = cv2.SIFT_create(nfeatures=key[0], contrastThreshold=key[1])
+    x0, y0, x1, y1 = _textured_box(grey)
+    kps, desc = _SIFT[key].detectAndCompute(np.ascontiguousarray(grey[y0:y1, x0:x1]), None)
+    return kps, desc, (x0, y0)
+
+
 def extract_features(image: np.ndarray, config: ClassicalFrontendConfig) -> tuple[np.ndarray, np.ndarray]:
     """SIFT of one (H, W, 3) uint8 RGB image: (K, 2) float64 uv in working-resolution pixels
     (+0.5 convention), strongest first, and (K, 128) float32 RootSIFT. A pure function of the
     image and the config (OpenCV's SIFT is deterministic), so any process can compute it."""
-    key = (config.max_features, config.contrast_threshold)
-    if key not in _SIFT:
-        _SIFT[key] = cv2.SIFT_create(nfeatures=key[0], contrastThreshold=key[1])
     grey = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
     h, w = grey.shape
     side = config.sift_max_side
     if side is not None and max(h, w) > side:
-        scale = side / max(h, w)
-        grey = cv2.resize(grey, (round(w * scale), round(h * scale)), interpolation=cv2.INTER_AREA)
+        grey = cv2.resize(grey, _copy_size(w, h, side), interpolation=cv2.INTER_AREA)
     # per-axis factor from the SIFT copy back to working-resolution pixels
     back = np.array([w / grey.shape[1], h / grey.shape[0]])
-    x0, y0, x1, y1 = _textured_box(grey)
-    kps, desc = _SIFT[key].detectAndCompute(np.ascontiguousarray(grey[y0:y1, x0:x1]), None)
+    kps, desc, offset = _detect(grey, config)
     if desc is None or len(kps) == 0:
         return np.zeros((0, 2)), np.zeros((0, 128), np.float32)
     order = np.argsort([-k.response for k in kps], kind="stable")  # strongest first
     # OpenCV -> +0.5 centres, then scaled: in the +0.5 convention pixel edges sit at integers,
     # so scaling the image scales coordinates by the same factor.
-    pts = np.array([kps[k].pt for k in order], dtype=np.float64) + (x0, y0)
+    pts = np.array([kps[k].pt for k in order], dtype=np.float64) + offset
     return (pts + 0.5) * back, _rootsift(desc[order])
 
 
@@ -335,18 +347,15 @@ def extract_fine_features(
     side = config.sift_max_side
     if side is None or max(h, w) <= side:
         return empty
-    factor = min(w / round(w * side / max(h, w)), h / round(h * side / max(h, w)))
-    key = (config.max_features, config.contrast_threshold)
-    if key not in _SIFT:
-        _SIFT[key] = cv2.SIFT_create(nfeatures=key[0], contrastThreshold=key[1])
-    x0, y0, x1, y1 = _textured_box(grey)
-    kps, desc = _SIFT[key].detectAndCompute(np.ascontiguousarray(grey[y0:y1, x0:x1]), None)
+    cw, ch = _copy_size(w, h, side)
+    factor = min(w / cw, h / ch)
+    kps, desc, offset = _detect(grey, config)
     if desc is None or len(kps) == 0:
         return empty
     size = np.array([k.size for k in kps])
     fine = np.flatnonzero(size < size.min() * factor)
     order = fine[np.argsort([-kps[k].response for k in fine], kind="stable")][: config.fine_features]
-    pts = np.array([kps[k].pt for k in order], dtype=np.float64).reshape(-1, 2) + (x0, y0)
+    pts = np.array([kps[k].pt for k in order], dtype=np.float64).reshape(-1, 2) + offset
     return pts + 0.5, _rootsift(desc[order])
 
 
@@ -889,28 +898,30 @@ class ClassicalFrontend:
             ids_i, ids_j, conf = self._putative(feats[i], feats[j])
             if ids_i.shape[0] < cfg.min_inliers:
                 continue
-            ci, cj = int(camera_of_image[i]), int(camera_of_image[j])
-            xi = pixels_to_rays(feats[i].uv[ids_i], cameras.params[ci])
-            xj = pixels_to_rays(feats[j].uv[ids_j], cameras.params[cj])
-            R_ji = poses.R[j] @ poses.R[i].T
-            t_ji = poses.t[j] - R_ji @ poses.t[i]
-            E = skew(t_ji) @ R_ji
-            f_px = 0.5 * (cameras.params[ci, 0] + cameras.params[cj, 0])
-            d = two_view.sampson_error(E, xi[:, :2] / xi[:, 2:], xj[:, :2] / xj[:, 2:]) * f_px
-            keep = d <= cfg.ransac_threshold_px
+            R_ji, t_ji = relative_pose(poses.R[i], poses.t[i], poses.R[j], poses.t[j])
+            m = PairMatches(
+                i=i,
+                j=j,
+                kp_i=ids_i.astype(np.int64),
+                kp_j=ids_j.astype(np.int64),
+                uv_i=feats[i].uv[ids_i],
+                uv_j=feats[j].uv[ids_j],
+                confidence=conf,
+                R_ji=R_ji,
+                t_ji=t_ji / max(np.linalg.norm(t_ji), 1e-12),
+                num_inliers=int(ids_i.shape[0]),
+            )
+            keep = epipolar_error_px(m, poses, cameras, camera_of_image) <= cfg.ransac_threshold_px
             if int(keep.sum()) < cfg.min_inliers:
                 continue
             matches.append(
-                PairMatches(
-                    i=i,
-                    j=j,
-                    kp_i=ids_i[keep].astype(np.int64),
-                    kp_j=ids_j[keep].astype(np.int64),
-                    uv_i=feats[i].uv[ids_i[keep]],
-                    uv_j=feats[j].uv[ids_j[keep]],
-                    confidence=conf[keep],
-                    R_ji=R_ji,
-                    t_ji=t_ji / max(np.linalg.norm(t_ji), 1e-12),
+                replace(
+                    m,
+                    kp_i=m.kp_i[keep],
+                    kp_j=m.kp_j[keep],
+                    uv_i=m.uv_i[keep],
+                    uv_j=m.uv_j[keep],
+                    confidence=m.confidence[keep],
                     num_inliers=int(keep.sum()),
                 )
             )
