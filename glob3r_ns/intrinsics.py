@@ -88,11 +88,13 @@ class IntrinsicsConfig:
     or RADIAL camera bending the corners by more is a fisheye and needs a fisheye model)."""
     max_decision_observations: int = 100_000
     """The decision (hypotheses, free against held, the fixed-point check) runs on a random sample
-    of whole tracks holding about this many observations when the capture has more; the chosen
-    intrinsics are then refined once on all of them. The intrinsics are a property of the
-    capture, not of each image: a sample spread over every image decides them as well, and the
-    decision's cost (about eight refinements) stops growing with the sequence's length.
-    0: no sample."""
+    of whole tracks holding about this many observations when the capture has more than twice as
+    many; the chosen intrinsics are then refined once on all of them. The intrinsics are a
+    property of the capture, not of each image: a sample spread over every image decides them as
+    well, and the decision's cost (three to eight refinements) stops growing with the sequence's
+    length. The sample costs that one more refinement on all tracks, so it is drawn only where it
+    is at most half of them (a decision of three refinements on a larger sample would cost more
+    than on all tracks). 0: no sample."""
     min_observations: int = 15
     """A registered image needs at least this many inlier observations after refinement (COLMAP's
     min_num_matches)."""
@@ -249,9 +251,10 @@ def _kept(ref: RefineResult, threshold: float) -> int:
 
 def decision_sample(tracks: Tracks, max_observations: int, seed: int = 0) -> np.ndarray | None:
     """(P,) bool: whole tracks drawn at random until about ``max_observations`` observations, or
-    None when the tracks hold no more than that (or ``max_observations`` is 0): decide on all."""
+    None when the tracks hold no more than twice that (or ``max_observations`` is 0): decide on
+    all (``IntrinsicsConfig.max_decision_observations``)."""
     lengths = tracks.track_lengths()
-    if max_observations <= 0 or int(lengths.sum()) <= max_observations:
+    if max_observations <= 0 or int(lengths.sum()) <= 2 * max_observations:
         return None
     order = np.random.default_rng(seed).permutation(tracks.num_points)
     take = order[np.cumsum(lengths[order]) <= max_observations]

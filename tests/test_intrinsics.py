@@ -167,6 +167,8 @@ def test_decision_sample_takes_whole_tracks_up_to_the_budget():
     o = point_ids.shape[0]
     tracks = Tracks(np.zeros(o, np.int64), point_ids, np.zeros((o, 2)), np.ones(o), 500)
     assert decision_sample(tracks, o) is None and decision_sample(tracks, 0) is None
+    # a sample of more than half the observations would cost more than it saves
+    assert decision_sample(tracks, (o + 1) // 2) is None and decision_sample(tracks, o // 2 - 1) is not None
     mask = decision_sample(tracks, o // 3)
     assert mask.shape == (500,) and mask.dtype == bool
     taken = int(lengths[mask].sum())
@@ -184,7 +186,7 @@ def test_intrinsics_decided_on_a_sample_match_the_decision_on_all_tracks(tmp_pat
     write_scene(scene, tmp_path)
     gt = load_ground_truth(tmp_path / "transforms.json")
     out = {}
-    for budget in (0, 8000):
+    for budget in (0, 4000):
         cfg = PipelineConfig(
             depth=False, intrinsics_selection=replace(IntrinsicsConfig(), max_decision_observations=budget)
         )
@@ -197,8 +199,8 @@ def test_intrinsics_decided_on_a_sample_match_the_decision_on_all_tracks(tmp_pat
         m = pose_metrics(rec.names, rec.poses, gt, focal_pred=rec.cameras.params[rec.camera_of_image, 0])
         assert m.num_registered == 12 and m.auc30 > 0.97, (budget, m)
         assert abs(rec.cameras.params[0, 0] / true_f - 1) < 0.01, (budget, rec.cameras.params[0])
-    (full, full_line), (part, part_line) = out[0], out[8000]
+    (full, full_line), (part, part_line) = out[0], out[4000]
     assert "sample" not in full_line and "decided on a sample" in part_line and "'all tracks'" in part_line
     assert full_line.split(";")[0].split("freed")[1] == part_line.split(";")[0].split("freed")[1]
-    assert full.tracks.num_observations > 8000
+    assert full.tracks.num_observations > 2 * 4000
     assert abs(part.cameras.params[0, 0] / full.cameras.params[0, 0] - 1) < 0.005
