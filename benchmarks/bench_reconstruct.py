@@ -1,6 +1,7 @@
 """Ours against COLMAP (incremental and global mapping, through pycolmap) on every posed real set.
 
     .venv/bin/python benchmarks/bench_reconstruct.py [--sets tum_fr3_long_office ...] [--methods ...]
+        [--json ROWS.json] [--poses DIR]
 
 Sets are discovered from ``../shared/data``: every folder with a ground-truth ``transforms.json``;
 its images are the folder its frames' ``file_path`` point into. Methods: ``ours`` (default
@@ -130,6 +131,8 @@ def main() -> None:
     ap.add_argument("--worker", choices=METHODS, help=argparse.SUPPRESS)
     ap.add_argument("--image-dir", type=Path, help=argparse.SUPPRESS)
     ap.add_argument("--json", type=Path, help="also write all rows to this JSON file")
+    ap.add_argument("--poses", type=Path, help="also write each run's poses to DIR/SET__METHOD.json "
+                    "(names, world-to-camera R and t, registered, focal in pixels of the set's images)")
     args = ap.parse_args()
     if args.worker:
         print(json.dumps(_worker(args.worker, args.image_dir)))
@@ -160,6 +163,10 @@ def main() -> None:
                 rows.append({"set": key, "method": method, "error": r["error"], "auc30": 0.0})
                 print(f"{key:<26}{method:<16}FAILED: {r['error']}", flush=True)
                 continue
+            if args.poses:
+                args.poses.mkdir(parents=True, exist_ok=True)
+                keep = ("names", "R", "t", "registered", "focal")
+                (args.poses / f"{key}__{method}.json").write_text(json.dumps({k: r[k] for k in keep}))
             poses = Poses(np.array(r["R"]), np.array(r["t"]), np.array(r["registered"], dtype=bool))
             m = pose_metrics(r["names"], poses, gt, focal_pred=np.array(r["focal"]))
             row = {
