@@ -22,6 +22,16 @@ which case it is: forward motion (the epipoles near the image centre, the optica
 coincide) is degenerate in the same way, and there bundle adjustment does not determine the focal
 either; ``intrinsics.select_intrinsics`` then tries focal hypotheses and frees the focal only when
 the data pin it down.
+
+Several cameras (``calibrate_across_cameras``). A photo collection has many cameras (a camera per
+image size: zoomed internet photos, portrait and landscape shots of one phone), most with one or
+two images and so with no pair of their own. A pair between two cameras constrains both focals
+through the same cost with ``E = K_j(f_j)^T F K_i(f_i)`` (GLOMAP's view-graph calibration
+optimises that cost over every camera). Here each camera that its own pairs do not determine gets
+a 1-D search of its focal with the other cameras' focals held at their current values (block
+coordinate descent on the joint cost, each step a global search on the grid, so that a start at
+the prior several times off the truth is no local trap), sweeping until no focal moves; a camera
+is determined when enough of its pairs are informative about its focal, the same test as above.
 """
 
 from __future__ import annotations
@@ -32,6 +42,7 @@ import numpy as np
 from scipy.optimize import minimize_scalar
 
 __all__ = [
+    "calibrate_across_cameras",
     "calibration_matrix",
     "estimate_shared_focal",
     "focal_cost",
@@ -182,3 +193,169 @@ def estimate_shared_focal(
     res = minimize_scalar(total, bounds=(lo, hi), method="bounded", options={"xatol": 1e-6})
     best = float(res.x) if res.fun <= costs[k] else float(log_f[k])
     return float(np.exp(best))
+
+
+def _cross_cost(
+    f: np.ndarray, on_i: np.ndarray, on_j: np.ndarray, f_other: np.ndarray, F: np.ndarray,
+    size_i: np.ndarray, size_j: np.ndarray,
+) -> np.ndarray:
+    """(P,) uncapped cost of pairs F (P, 3, 3) with one camera's focal at f (P,) pixels.
+
+    on_i / on_j (P,) bool: that camera is image i's / image j's of the pair (both for a pair of its
+    own); f_other (P,) the focal of the pair's other camera (unused where both sides are the
+    camera); size_i / size_j (P, 2) the image sizes of both sides (principal points at centres)."""
+    P = F.shape[0]
+    Ki = np.zeros((P, 3, 3))
+    Kj = np.zeros((P, 3, 3))
+    Ki[:, 0, 0] = Ki[:, 1, 1] = np.where(on_i, f, f_other)
+    Kj[:, 0, 0] = Kj[:, 1, 1] = np.where(on_j, f, f_other)
+    Ki[:, :2, 2], Kj[:, :2, 2] = size_i / 2.0, size_j / 2.0
+    Ki[:, 2, 2] = Kj[:, 2, 2] = 1.0
+    E = np.einsum("pji,pjk,pkl->pil", Kj, F, Ki)  # K_j^T F K_i
+    sv = np.linalg.svd(E, compute_uv=False)
+    return (sv[:, 0] - sv[:, 1]) / np.maximum(sv[:, 0] + sv[:, 1], 1e-300)
+
+
+def calibrate_across_cameras(
+    focals: np.ndarray,
+    determined: np.ndarray,
+    sizes: np.ndarray,
+    cams_i: np.ndarray,
+    cams_j: np.ndarray,
+    F_list: Sequence[np.ndarray],
+    weights: Sequence[float] | np.ndarray | None = None,
+    min_factor: float = 0.3,
+    max_factor: float = 5.0,
+    grid: int = 120,
+    cap: float = 0.5,
+    min_pairs: int = 2,
+    max_sweeps: int = 10,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Focals of the cameras that their own pairs do not determine, from the pairs between
+    cameras (module docstring).
+
+    focals: (C,) start focal of every camera in pixels (the determined ones stay as they are);
+    determined: (C,) bool, the focal is already determined (e.g. by ``estimate_shared_focal``);
+    sizes: (C, 2) width, height per camera (principal point at the centre); cams_i / cams_j (P,):
+    the cameras of the two images of each pair; F_list: P matrices with ``x_j^T F x_i = 0`` in
+    pixels; weights: (P,) (e.g. inlier counts) or None; min_factor / max_factor / grid: the
+    search grid (``estimate_shared_focal``'s); min_pairs: pairs a camera's focal must fit (cost
+    below ``FIT_MAX``): one pair between two cameras gives two equations (Kruppa's), a second
+    one over-determines the focal and can refute the first.
+
+    Tests, after the search: a camera is determined when its pairs fit it and doubling or halving
+    its focal alone raises the mean capped cost of its pairs by more than ``CONTRAST``
+    (``estimate_shared_focal``'s test of one pair). A camera that fails goes back to its start and
+    its pairs leave the search, which is run again without them. When, with no camera determined
+    beforehand, doubling or halving every focal together raises the cost by no more than that, the
+    pairs determine the focals' ratios only (the known degeneracy: optical axes that meet in one
+    point, as around an object or a building, or nearly coincide, as in forward motion): the
+    focals keep those ratios with their geometric mean at the start's, and none is determined.
+
+    Returns the (C,) focals and the (C,) bool determined flags.
+    """
+    focals = np.asarray(focals, dtype=np.float64).copy()
+    start = focals.copy()
+    found = np.asarray(determined, dtype=bool).copy()
+    if len(F_list) == 0:
+        return focals, found
+    sizes = np.asarray(sizes, dtype=np.float64).reshape(-1, 2)
+    cams_i, cams_j = np.asarray(cams_i, dtype=np.int64), np.asarray(cams_j, dtype=np.int64)
+    F = np.asarray(F_list, dtype=np.float64).reshape(-1, 3, 3)
+    F = F / np.linalg.norm(F, axis=(1, 2), keepdims=True)
+    w = np.ones(F.shape[0]) if weights is None else np.asarray(weights, dtype=np.float64)
+    if not (cams_i.shape == cams_j.shape == w.shape == (F.shape[0],)):
+        raise ValueError(f"cams_i, cams_j and weights must have shape ({F.shape[0]},)")
+    any_fixed = bool(found.any())
+    active = np.ones(F.shape[0], dtype=bool)  # pairs still in the search
+
+    def cost(x: np.ndarray, cams: list[int], sel: np.ndarray) -> np.ndarray:
+        """(len(sel),) cost of pairs ``sel`` with ``cams``' log focals at x, the others as they are."""
+        f = focals.copy()
+        f[cams] = np.exp(x)
+        ones = np.ones(sel.shape[0], dtype=bool)
+        return _cross_cost(f[cams_i[sel]], ones, ~ones, f[cams_j[sel]], F[sel], sizes[cams_i[sel]], sizes[cams_j[sel]])
+
+    def pairs_of(cams: list[int]) -> np.ndarray:
+        return np.flatnonzero(active & (np.isin(cams_i, cams) | np.isin(cams_j, cams)))
+
+    def mean_capped(x: np.ndarray, cams: list[int], sel: np.ndarray) -> float:
+        return float((w[sel] * np.minimum(cost(x, cams, sel), cap)).sum() / max(float(w[sel].sum()), 1e-300))
+
+    def descend(cams: list[int]) -> None:
+        """Block coordinate descent of the capped joint cost, a global 1-D grid search per camera."""
+        for _ in range(max_sweeps):
+            moved = 0.0
+            for c in cams:
+                sel = pairs_of([c])
+                log_f = _log_grid(int(sizes[c, 0]), int(sizes[c, 1]), min_factor, max_factor, grid)
+                costs = np.array([mean_capped(np.array([v]), [c], sel) for v in log_f])
+                g = int(np.argmin(costs))
+                lo, hi = log_f[max(g - 1, 0)], log_f[min(g + 1, grid - 1)]
+                res = minimize_scalar(
+                    lambda v, c=c, sel=sel: mean_capped(np.array([v]), [c], sel),
+                    bounds=(lo, hi), method="bounded", options={"xatol": 1e-6},
+                )
+                best = float(res.x) if res.fun <= costs[g] else float(log_f[g])
+                moved = max(moved, abs(best - np.log(focals[c])))
+                focals[c] = float(np.exp(best))
+            if moved < 1e-4:
+                return
+
+    def polish(cams: list[int]) -> None:
+        """Joint least squares of the costs of the pairs under the cap: coordinate descent crawls
+        along a valley (the focals' common scale) that the joint step crosses."""
+        from scipy.optimize import least_squares
+        from scipy.sparse import lil_matrix
+
+        sel = pairs_of(cams)
+        x0 = np.log(focals[cams])
+        sel = sel[cost(x0, cams, sel) < cap]
+        if sel.shape[0] == 0:
+            return
+        col = {c: k for k, c in enumerate(cams)}
+        pattern = lil_matrix((sel.shape[0], len(cams)), dtype=np.int8)
+        for row, p in enumerate(sel):
+            for c in (int(cams_i[p]), int(cams_j[p])):
+                if c in col:
+                    pattern[row, col[c]] = 1
+        sw = np.sqrt(w[sel] / w[sel].sum())
+        res = least_squares(
+            lambda x: sw * cost(x, cams, sel), x0, jac_sparsity=pattern, loss="soft_l1", f_scale=FIT_MAX,
+            xtol=1e-10, ftol=1e-12, gtol=1e-12, max_nfev=200,
+        )
+        every = pairs_of(cams)
+        if np.all(np.isfinite(res.x)) and mean_capped(res.x, cams, every) <= mean_capped(x0, cams, every):
+            focals[cams] = np.exp(res.x)
+
+    def rise(cams: list[int], v: np.ndarray) -> float:
+        """How much doubling or halving ``cams``' focals along v raises their pairs' mean capped cost."""
+        sel = pairs_of(cams)
+        x0 = np.log(focals[cams])
+        base = mean_capped(x0, cams, sel)
+        return min(mean_capped(x0 + np.log(2.0) * v, cams, sel), mean_capped(x0 - np.log(2.0) * v, cams, sel)) - base
+
+    def fits(c: int) -> bool:
+        sel = pairs_of([c])
+        return int((cost(np.log(focals[[c]]), [c], sel) < FIT_MAX).sum()) >= min_pairs
+
+    free = [int(c) for c in np.flatnonzero(~found) if pairs_of([int(c)]).shape[0] > 0]
+    # the cameras with the most pair weight to determined cameras first: their start is the best
+    free.sort(key=lambda c: -float(w[((cams_i == c) & found[cams_j]) | ((cams_j == c) & found[cams_i])].sum()))
+    while free:
+        descend(free)
+        polish(free)
+        rejected = [c for c in free if not fits(c) or rise([c], np.ones(1)) <= CONTRAST]
+        for c in rejected:
+            focals[c] = start[c]
+            active &= (cams_i != c) & (cams_j != c)
+        free = [c for c in free if c not in rejected]
+        if rejected:
+            continue
+        if not any_fixed and rise(free, np.ones(len(free))) <= CONTRAST:
+            # only the ratios are determined: keep them, around the start's geometric mean
+            focals[free] *= float(np.exp(np.mean(np.log(start[free]) - np.log(focals[free]))))
+            break
+        found[free] = True
+        break
+    return focals, found

@@ -26,7 +26,7 @@ from typing import Literal
 import numpy as np
 
 from glob3r_ns.bundle_adjustment import BAConfig, bundle_adjust
-from glob3r_ns.calibration import focal_is_determined
+from glob3r_ns.calibration import calibrate_across_cameras, focal_is_determined
 from glob3r_ns.depth import DepthAlignConfig, dense_depth, keyframe_scale_sources
 from glob3r_ns.executor import Executor, make_executor
 from glob3r_ns.frontends import FrontendConfig, make_frontend
@@ -388,21 +388,37 @@ def _local_descriptors(frontend, images: ImageSet) -> list[np.ndarray]:
     return [rootsift_features(img) for img in images.images]
 
 
-def _focal_from_pairs(images: ImageSet, matches: list, predictions: list[WindowPrediction]) -> bool:
+def _focal_from_pairs(
+    images: ImageSet, matches: list, predictions: list[WindowPrediction], cameras: Cameras
+) -> bool:
     """Whether the start focal was determined by the data: the frontend predicted intrinsics (a
     learned frontend's K priors), or the verified pairs' fundamental matrices pin it down for
-    every camera (``calibration.focal_is_determined``); else it is an uninformed default."""
+    every camera (``calibration.focal_is_determined`` on a camera's own pairs, else, with several
+    cameras, ``calibration.calibrate_across_cameras`` on the pairs between them from the start
+    ``cameras``); else it is an uninformed default."""
     if any(p.K is not None for pred in predictions for p in pred.priors.values()) and not any(
         m.F is not None for m in matches
     ):
         return True
     cams = images.camera_of_image
+    determined = np.zeros(cameras.num_cameras, dtype=bool)
     for c in np.unique(cams):
         Fs = [m.F for m in matches if m.F is not None and cams[m.i] == c and cams[m.j] == c]
         w, h = images.size(int(np.flatnonzero(cams == c)[0]))
-        if not focal_is_determined(Fs, w, h):
-            return False
-    return True
+        determined[c] = focal_is_determined(Fs, w, h)
+    if determined[np.unique(cams)].all() or cameras.num_cameras == 1:
+        return bool(determined[np.unique(cams)].all())
+    with_F = [m for m in matches if m.F is not None]
+    _, found = calibrate_across_cameras(
+        cameras.params[:, 0],
+        determined,
+        cameras.sizes,
+        np.array([cams[m.i] for m in with_F], dtype=np.int64),
+        np.array([cams[m.j] for m in with_F], dtype=np.int64),
+        [m.F for m in with_F],
+        [float(m.uv_i.shape[0]) for m in with_F],
+    )
+    return bool(found[np.unique(cams)].all())
 
 
 def _unregister_unsupported(ref: RefineResult, images: ImageSet, config: PipelineConfig):
@@ -701,7 +717,7 @@ def _run_pipeline(images: ImageSet, config: PipelineConfig, progress, executor: 
                 cameras,
                 images.camera_of_image,
                 ref_config,
-                _focal_from_pairs(images, matches, predictions),
+                _focal_from_pairs(images, matches, predictions, cameras),
                 config.intrinsics_selection,
                 None if sample is None else partial(start, sampled=True),
             )

@@ -120,3 +120,89 @@ def test_noisy_orbit_falls_back_to_the_prior():
             F, _ = cv2.findFundamentalMat(uv[0], uv[1], cv2.FM_8POINT)
             F_list.append(F)
     assert estimate_shared_focal(F_list, None, W, H, prior_factor=1.2) == pytest.approx(1.2 * max(W, H))
+
+
+def _look_at(centre: np.ndarray, target: np.ndarray, roll: float) -> tuple[np.ndarray, np.ndarray]:
+    """World-to-camera (R, t), OpenCV axes, camera at ``centre`` looking at ``target``."""
+    z = target - centre
+    z /= np.linalg.norm(z)
+    x = np.cross(np.array([0.0, 1.0, 0.0]), z)
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    R = so3_exp(np.array([0.0, 0.0, roll])) @ np.stack([x, y, z])
+    return R, -R @ centre
+
+
+def _collection(rng, focals, sizes, jitter: float, noise_px: float):
+    """Pairs (cam_i, cam_j, F, inliers) of a photo collection: one camera per image, cameras on a
+    ring of radius 6 looking at points near the origin (targets jittered by ``jitter``)."""
+    n = len(focals)
+    X = rng.uniform(-1.5, 1.5, (400, 3))
+    poses = []
+    for k in range(n):
+        a = 2 * np.pi * k / n + rng.normal(0, 0.1)
+        centre = np.array([6 * np.sin(a), rng.normal(0, 0.5), -6 * np.cos(a)])
+        poses.append(_look_at(centre, rng.normal(0, jitter, 3) * (jitter > 0), rng.normal(0, 0.1)))
+    Ks = [calibration_matrix(f, w, h) for f, (w, h) in zip(focals, sizes, strict=True)]
+    out = []
+    for i in range(n):
+        for j in range(i + 1, n):
+            if min(abs(i - j), n - abs(i - j)) > 2:  # neighbours on the ring see the same side
+                continue
+            (Ri, ti), (Rj, tj) = poses[i], poses[j]
+            R, t = Rj @ Ri.T, tj - Rj @ Ri.T @ ti
+            if noise_px == 0:
+                F = np.linalg.inv(Ks[j]).T @ skew(t) @ R @ np.linalg.inv(Ks[i])
+            else:
+                ui = (X @ Ri.T + ti) @ Ks[i].T
+                uj = (X @ Rj.T + tj) @ Ks[j].T
+                ui = ui[:, :2] / ui[:, 2:] + rng.normal(0, noise_px, (400, 2))
+                uj = uj[:, :2] / uj[:, 2:] + rng.normal(0, noise_px, (400, 2))
+                F, _ = cv2.findFundamentalMat(ui, uj, cv2.FM_8POINT)
+            out.append((i, j, F, 400.0))
+    return out
+
+
+@pytest.mark.parametrize("noise_px", [0.0, 0.5])
+def test_focals_of_one_image_cameras_recovered_across_cameras(noise_px):
+    """A photo collection with a camera per image (zoomed photos, 0.4x to 2.5x the image size):
+    no camera has a pair of its own, the pairs between cameras determine every focal."""
+    from glob3r_ns.calibration import calibrate_across_cameras
+
+    rng = np.random.default_rng(1)
+    focals = np.array([420.0, 2600.0, 900.0, 1500.0, 700.0, 2100.0, 1100.0, 560.0])
+    sizes = np.array([(1000, 700), (700, 1000), (1024, 683), (800, 800)] * 2)
+    pairs = _collection(rng, focals, sizes, jitter=1.0, noise_px=noise_px)
+    start = 1.2 * sizes.max(1)  # COLMAP's prior: up to 5x off the truth here
+    est, found = calibrate_across_cameras(
+        start, np.zeros(8, bool), sizes, [p[0] for p in pairs], [p[1] for p in pairs], [p[2] for p in pairs],
+        [p[3] for p in pairs],
+    )
+    assert found.all()
+    tol = 1e-3 if noise_px == 0 else 0.05
+    assert np.max(np.abs(est / focals - 1)) < tol, est / focals
+    # a camera already determined is kept as it is
+    est2, _ = calibrate_across_cameras(
+        np.r_[500.0, start[1:]], np.r_[True, np.zeros(7, bool)], sizes, [p[0] for p in pairs],
+        [p[1] for p in pairs], [p[2] for p in pairs],
+    )
+    assert est2[0] == 500.0
+
+
+def test_focals_across_cameras_only_up_to_scale_when_the_optical_axes_meet():
+    """Every camera looking at one point (an orbit): the pairs fix the focals' ratios, not their
+    common scale; none is reported determined, and the scale stays the start's."""
+    from glob3r_ns.calibration import calibrate_across_cameras
+
+    rng = np.random.default_rng(2)
+    focals = np.array([500.0, 900.0, 1300.0, 700.0, 1100.0, 600.0])
+    sizes = np.array([(800, 600)] * 6)
+    pairs = _collection(rng, focals, sizes, jitter=0.0, noise_px=0.0)
+    start = np.full(6, 960.0)
+    est, found = calibrate_across_cameras(
+        start, np.zeros(6, bool), sizes, [p[0] for p in pairs], [p[1] for p in pairs], [p[2] for p in pairs]
+    )
+    assert not found.any()
+    ratio = est / focals
+    assert np.max(np.abs(ratio / ratio.mean() - 1)) < 5e-3, ratio
+    assert abs(np.exp(np.mean(np.log(est))) / 960.0 - 1) < 1e-9

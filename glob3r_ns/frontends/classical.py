@@ -75,7 +75,7 @@ import torch
 
 from glob3r_ns import two_view
 from glob3r_ns.bundle_adjustment import _pairs_within_groups
-from glob3r_ns.calibration import estimate_shared_focal
+from glob3r_ns.calibration import calibrate_across_cameras, estimate_shared_focal, focal_is_determined
 from glob3r_ns.geometry import project_to_so3, relative_pose
 from glob3r_ns.spill import SpillStore
 from glob3r_ns.tracks import build_tracks
@@ -618,10 +618,14 @@ class ClassicalFrontend:
         if images.known_cameras is not None:
             return {c: images.known_cameras.K(c) for c in range(images.known_cameras.num_cameras)}
         cams = images.camera_of_image
-        out: dict[int, np.ndarray] = {}
-        for c in np.unique(cams):
+        cameras = [int(c) for c in np.unique(cams)]
+        focal = np.zeros(int(cams.max()) + 1)
+        determined = np.zeros(focal.shape[0], dtype=bool)
+        sizes = np.zeros((focal.shape[0], 2))
+        for c in cameras:
             first = int(np.flatnonzero(cams == c)[0])
             w, h = images.size(first)
+            sizes[c] = (w, h)
             Fs, ws, planar_Fs, planar_ws = [], [], [], []
             for (a, b), g in self._pairs.items():
                 if g is not None and g.F is not None and cams[a] == c and cams[b] == c:
@@ -632,7 +636,7 @@ class ClassicalFrontend:
             if len(Fs) < cfg.min_calibration_pairs:
                 Fs, ws = Fs + planar_Fs, ws + planar_ws
             if Fs:
-                f = estimate_shared_focal(
+                focal[c] = estimate_shared_focal(
                     Fs,
                     ws,
                     w,
@@ -641,9 +645,35 @@ class ClassicalFrontend:
                     cfg.focal_max_factor,
                     prior_factor=cfg.default_focal_factor,
                 )
+                determined[c] = len(cameras) > 1 and focal_is_determined(
+                    Fs, w, h, cfg.focal_min_factor, cfg.focal_max_factor
+                )
             else:
-                f = cfg.default_focal_factor * max(w, h)
-            out[int(c)] = np.array([[f, 0.0, w / 2.0], [0.0, f, h / 2.0], [0.0, 0.0, 1.0]])
+                focal[c] = cfg.default_focal_factor * max(w, h)
+        if len(cameras) > 1 and not determined[cameras].all():
+            # a camera per image size (a photo collection): the pairs between cameras
+            pairs = [
+                (a, b, g)
+                for (a, b), g in self._pairs.items()
+                if g is not None and g.F is not None and not (g.H is not None and g.h_ratio >= cfg.planar_h_ratio)
+            ]
+            if pairs:
+                focal, _ = calibrate_across_cameras(
+                    focal,
+                    determined,
+                    sizes,
+                    np.array([cams[a] for a, _, _ in pairs]),
+                    np.array([cams[b] for _, b, _ in pairs]),
+                    [g.F for _, _, g in pairs],
+                    [float(g.idx_i.shape[0]) for _, _, g in pairs],
+                    cfg.focal_min_factor,
+                    cfg.focal_max_factor,
+                )
+        out: dict[int, np.ndarray] = {}
+        for c in cameras:
+            w, h = sizes[c]
+            f = float(focal[c])
+            out[c] = np.array([[f, 0.0, w / 2.0], [0.0, f, h / 2.0], [0.0, 0.0, 1.0]])
         return out
 
     # ---- relative pose --------------------------------------------------------------------
