@@ -268,7 +268,7 @@ def select_intrinsics(
     cameras: Cameras,
     camera_of_image: np.ndarray,
     refine_config: RefineConfig,
-    focal_from_pairs: bool,
+    focal_from_pairs: bool | np.ndarray,
     config: IntrinsicsConfig = IntrinsicsConfig(),
     start_sample: Callable[[Cameras], tuple[Poses, np.ndarray, Tracks]] | None = None,
 ) -> tuple[RefineResult, IntrinsicsDecision]:
@@ -281,7 +281,9 @@ def select_intrinsics(
         intrinsics are refined once more on ``start``'s tracks (held instead if that camera is
         implausible).
     cameras: the prior cameras; focal_from_pairs: the prior focal was estimated from the pairs
-        (else it is an uninformed default and hypotheses around it are tried).
+        (else it is an uninformed default and hypotheses around it are tried), one bool for all
+        cameras or (C,) per camera: the hypotheses then scale, and the fixed-point check of a
+        freed focal looks at, only the cameras whose focal the pairs did not determine.
     refine_config: the refinement's options with everything the caller wants free, free.
     Returns the chosen refinement and the decision.
     """
@@ -291,10 +293,11 @@ def select_intrinsics(
     kept: dict[str, int] = {}
     reasons: list[str] = []
     best: tuple[int, Cameras, RefineResult, tuple] | None = None
-    factors = (1.0,) if focal_from_pairs else config.focal_hypotheses
+    from_pairs = np.broadcast_to(np.asarray(focal_from_pairs, dtype=bool), (cameras.num_cameras,))
+    factors = (1.0,) if from_pairs.all() else config.focal_hypotheses
     for factor in factors:
         cams = replace(cameras, params=np.array(cameras.params))
-        cams.params[:, :2] *= factor
+        cams.params[~from_pairs, :2] *= factor
         poses, points, tracks = decide(cams)
         if poses.registered.sum() < 2:
             continue
@@ -335,7 +338,7 @@ def select_intrinsics(
         if n < (1.0 - config.free_inlier_tolerance) * n_held:
             reasons.append(f"{name} fit rejected: {n} inlier observations against {n_held} held")
             continue
-        if cfg.ba.refine_focal and not focal_from_pairs:
+        if cfg.ba.refine_focal and not from_pairs.all():
             # an uninformed prior: the focal is determined when it is a fixed point of placing the
             # cameras with it and adjusting again; along a flat direction (forward motion) the
             # adjustment keeps drifting with the bias of the noise instead
@@ -344,7 +347,7 @@ def select_intrinsics(
             p2, X2, t2 = decide(again)
             other = refine(p2, again, camera_of_image, X2, t2, cfg) if p2.registered.sum() >= 2 else None
             f_b = other.cameras.params[:, 0] if other is not None else np.full_like(f_a, np.nan)
-            spread = float(np.max(np.abs(np.log(f_a / f_b))))
+            spread = float(np.max(np.abs(np.log(f_a / f_b))[~from_pairs]))
             if not spread <= config.max_focal_spread:
                 reasons.append(
                     f"{name} fit rejected: the focal is not determined (from {cams.params[0, 0]:.1f} px it "

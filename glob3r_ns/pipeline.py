@@ -390,16 +390,16 @@ def _local_descriptors(frontend, images: ImageSet) -> list[np.ndarray]:
 
 def _focal_from_pairs(
     images: ImageSet, matches: list, predictions: list[WindowPrediction], cameras: Cameras
-) -> bool:
-    """Whether the start focal was determined by the data: the frontend predicted intrinsics (a
-    learned frontend's K priors), or the verified pairs' fundamental matrices pin it down for
-    every camera (``calibration.focal_is_determined`` on a camera's own pairs, else, with several
-    cameras, ``calibration.calibrate_across_cameras`` on the pairs between them from the start
-    ``cameras``); else it is an uninformed default."""
+) -> np.ndarray:
+    """(C,) bool: whether each camera's start focal was determined by the data: the frontend
+    predicted intrinsics (a learned frontend's K priors), or the verified pairs' fundamental
+    matrices pin it down (``calibration.focal_is_determined`` on the camera's own pairs, else,
+    with several cameras, ``calibration.calibrate_across_cameras`` on the pairs between them from
+    the start ``cameras``); else it is an uninformed default."""
     if any(p.K is not None for pred in predictions for p in pred.priors.values()) and not any(
         m.F is not None for m in matches
     ):
-        return True
+        return np.ones(cameras.num_cameras, dtype=bool)
     cams = images.camera_of_image
     determined = np.zeros(cameras.num_cameras, dtype=bool)
     for c in np.unique(cams):
@@ -407,7 +407,7 @@ def _focal_from_pairs(
         w, h = images.size(int(np.flatnonzero(cams == c)[0]))
         determined[c] = focal_is_determined(Fs, w, h)
     if determined[np.unique(cams)].all() or cameras.num_cameras == 1:
-        return bool(determined[np.unique(cams)].all())
+        return determined
     with_F = [m for m in matches if m.F is not None]
     _, found = calibrate_across_cameras(
         cameras.params[:, 0],
@@ -418,7 +418,7 @@ def _focal_from_pairs(
         [m.F for m in with_F],
         [float(m.uv_i.shape[0]) for m in with_F],
     )
-    return bool(found[np.unique(cams)].all())
+    return found
 
 
 def _unregister_unsupported(ref: RefineResult, images: ImageSet, config: PipelineConfig):

@@ -204,3 +204,37 @@ def test_intrinsics_decided_on_a_sample_match_the_decision_on_all_tracks(tmp_pat
     assert full_line.split(";")[0].split("freed")[1] == part_line.split(";")[0].split("freed")[1]
     assert full.tracks.num_observations > 2 * 4000
     assert abs(part.cameras.params[0, 0] / full.cameras.params[0, 0] - 1) < 0.005
+
+
+def test_focal_hypotheses_and_fixed_point_only_for_cameras_the_pairs_left_undetermined():
+    """Two cameras, the first determined by the pairs: the focal hypotheses scale the second only,
+    and the first camera's start focal is never changed by them."""
+    from glob3r_ns.intrinsics import select_intrinsics
+
+    sc = make_scene(12, 40, noise_px=0.3, seed=3)
+    camera_of_image = np.arange(12) % 2
+    cams = Cameras(np.repeat(sc.cameras.params, 2, 0), np.repeat(sc.cameras.sizes, 2, 0), sc.cameras.model)
+    seen = []
+
+    def start(c: Cameras):
+        seen.append(c.params[:, 0].copy())
+        return sc.poses, sc.points, sc.tracks
+
+    ref, _ = select_intrinsics(
+        start, cams, camera_of_image, RefineConfig(), np.array([True, False]), IntrinsicsConfig()
+    )
+    n_h = len(IntrinsicsConfig().focal_hypotheses)
+    hyp = np.array(seen[:n_h])  # one placement per hypothesis (then the fixed-point check's)
+    assert len(seen) >= n_h
+    assert np.all(hyp[:, 0] == cams.params[0, 0])  # the determined camera is never scaled
+    np.testing.assert_allclose(hyp[:, 1] / cams.params[1, 0], IntrinsicsConfig().focal_hypotheses)
+    assert np.all(np.isfinite(ref.cameras.params))
+    # one bool for every camera is the old rule: every camera is scaled together
+    both = []
+    select_intrinsics(
+        lambda c: (both.append(c.params[:, 0].copy()), (sc.poses, sc.points, sc.tracks))[1],
+        cams, camera_of_image, RefineConfig(), False, IntrinsicsConfig(),
+    )
+    both = np.array(both[:n_h])
+    np.testing.assert_allclose(both[:, 0], both[:, 1])
+    np.testing.assert_allclose(both[:, 0] / cams.params[0, 0], IntrinsicsConfig().focal_hypotheses)
