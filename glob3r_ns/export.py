@@ -728,8 +728,14 @@ def write_undistorted(output_dir: Path, depth_names: list[str] | None, factor: f
     import pycolmap
 
     tmp = _new_tmp_dir(output_dir)
+    level = pycolmap.logging.minloglevel
     try:
-        pycolmap.undistort_images(str(tmp), str(output_dir / "sparse" / "0"), str(output_dir / "images"))
+        # COLMAP logs a line per image at INFO on stderr; our stage table reports the export
+        pycolmap.logging.minloglevel = max(int(level), int(pycolmap.logging.Level.WARNING.value))
+        try:
+            pycolmap.undistort_images(str(tmp), str(output_dir / "sparse" / "0"), str(output_dir / "images"))
+        finally:
+            pycolmap.logging.minloglevel = level
         s0 = tmp / "sparse" / "0"
         s0.mkdir()
         for f in (tmp / "sparse").iterdir():

@@ -18,9 +18,11 @@ What it does, in order, for every file (inputs on disk are only read, never modi
    in ``known_intrinsics`` are scaled per axis by ``new_width / width`` and
    ``new_height / height`` (pixel centres at +0.5, so a pixel coordinate scales as ``u * s``).
 
-Cameras: images whose original (EXIF-upright) sizes are equal share one camera; different sizes
-get different cameras, numbered by first appearance in name order. (So a portrait and a
-landscape photo from the same device count as two cameras.)
+Cameras: images whose original (EXIF-upright) sizes and EXIF focal lengths (``exif_focal_px``,
+to 0.1 px; absent counts as one value) are equal share one camera; others get different cameras,
+numbered by first appearance in name order. (So a portrait and a landscape photo from the same
+device count as two cameras, and so do two zoom settings.) A camera's EXIF focal is kept as
+``ImageSet.focal_priors``, the start of its self-calibration (COLMAP's prior focal length).
 
 Sequence detection (``ordered=None``): see ``detect_ordered``; the rule is deliberately
 conservative, because treating a set as a sequence loses pairs while the reverse only costs time.
@@ -378,7 +380,7 @@ def load_image_set(
     if not paths:
         raise ImageLoadError(_empty_message(root, recursive))
 
-    names, orig_sizes, bad = [], [], []
+    names, orig_sizes, exif_focals, bad = [], [], [], []
     spill = max_resident is not None and len(paths) > max_resident
     images = SpilledImages(max_resident) if spill else []
     for p in paths:
@@ -389,6 +391,7 @@ def load_image_set(
             continue
         names.append(p.relative_to(root).as_posix())
         orig_sizes.append((full.shape[1], full.shape[0]))
+        exif_focals.append(exif_focal_px(p))
         images.append(_resize(full, max_size))
 
     if bad:
@@ -415,8 +418,20 @@ def load_image_set(
     work = np.asarray([(sh[1], sh[0]) for sh in (images.shapes if spill else (im.shape for im in images))])
     work = work.astype(np.int64)
     scales = work.max(axis=1) / orig.max(axis=1)
-    size_ids: dict[tuple[int, int], int] = {}
-    camera_of_image = np.asarray([size_ids.setdefault(tuple(s), len(size_ids)) for s in orig], dtype=np.int64)
+    camera_ids: dict[tuple, int] = {}
+    keys = [(int(s[0]), int(s[1]), None if f is None else round(f, 1)) for s, f in zip(orig, exif_focals, strict=True)]
+    camera_of_image = np.asarray([camera_ids.setdefault(k, len(camera_ids)) for k in keys], dtype=np.int64)
+    focal_priors = None
+    if any(f is not None for f in exif_focals):
+        focal_priors = np.full(len(camera_ids), np.nan)
+        for (_, _, f), c in camera_ids.items():
+            if f is not None:
+                first = int(np.flatnonzero(camera_of_image == c)[0])
+                focal_priors[c] = exif_focals[first] * scales[first]
+        log.info(
+            "Focal lengths from EXIF for %d of %d camera(s) of %s (the start of their calibration)",
+            int(np.isfinite(focal_priors).sum()), len(camera_ids), root,
+        )
 
     if ordered is None:
         guess = detect_ordered(names)
@@ -441,6 +456,7 @@ def load_image_set(
         ordered=bool(ordered),
         camera_of_image=camera_of_image,
         known_cameras=known,
+        focal_priors=focal_priors,
     )
 
 

@@ -86,6 +86,11 @@ class IntrinsicsConfig:
     max_radial_change: float = 0.5
     """Largest relative change of the radius by radial distortion inside the image (a SIMPLE_RADIAL
     or RADIAL camera bending the corners by more is a fisheye and needs a fisheye model)."""
+    exif_focal_tolerance: float = 0.1
+    """Where the pairs do not determine a camera's focal but its files' EXIF gives one, a freed
+    fit must keep it within this relative distance of the EXIF value (rounded 35 mm equivalents
+    and crops make EXIF good to a few per cent; along a direction the data leave flat, as in
+    forward motion, adjustment drifts farther)."""
     max_decision_observations: int = 100_000
     """The decision (hypotheses, free against held, the fixed-point check) runs on a random sample
     of whole tracks holding about this many observations when the capture has more than twice as
@@ -271,6 +276,7 @@ def select_intrinsics(
     focal_from_pairs: bool | np.ndarray,
     config: IntrinsicsConfig = IntrinsicsConfig(),
     start_sample: Callable[[Cameras], tuple[Poses, np.ndarray, Tracks]] | None = None,
+    informed_prior: np.ndarray | None = None,
 ) -> tuple[RefineResult, IntrinsicsDecision]:
     """Refine with the intrinsics the capture determines (module docstring).
 
@@ -284,6 +290,9 @@ def select_intrinsics(
         (else it is an uninformed default and hypotheses around it are tried), one bool for all
         cameras or (C,) per camera: the hypotheses then scale, and the fixed-point check of a
         freed focal looks at, only the cameras whose focal the pairs did not determine.
+    informed_prior: (C,) bool, the camera's prior focal is informed (its files' EXIF focal) though
+        the pairs may not determine it: no hypotheses around it, but a freed focal must still
+        pass the fixed-point check where ``focal_from_pairs`` is False; None: no camera's is.
     refine_config: the refinement's options with everything the caller wants free, free.
     Returns the chosen refinement and the decision.
     """
@@ -294,10 +303,11 @@ def select_intrinsics(
     reasons: list[str] = []
     best: tuple[int, Cameras, RefineResult, tuple] | None = None
     from_pairs = np.broadcast_to(np.asarray(focal_from_pairs, dtype=bool), (cameras.num_cameras,))
-    factors = (1.0,) if from_pairs.all() else config.focal_hypotheses
+    known = from_pairs | (False if informed_prior is None else np.asarray(informed_prior, dtype=bool))
+    factors = (1.0,) if known.all() else config.focal_hypotheses
     for factor in factors:
         cams = replace(cameras, params=np.array(cameras.params))
-        cams.params[~from_pairs, :2] *= factor
+        cams.params[~known, :2] *= factor
         poses, points, tracks = decide(cams)
         if poses.registered.sum() < 2:
             continue
@@ -310,7 +320,9 @@ def select_intrinsics(
         if best is None or n > best[0]:
             best = (n, cams, ref, (poses, points, tracks))
     if best is None and start_sample is not None:  # the sample placed too little: decide on all
-        return select_intrinsics(start, cameras, camera_of_image, refine_config, focal_from_pairs, config)
+        return select_intrinsics(
+            start, cameras, camera_of_image, refine_config, focal_from_pairs, config, None, informed_prior
+        )
     if best is None:  # no hypothesis placed two images: let the caller report it
         poses, points, tracks = start(cameras)
         return refine(poses, cameras, camera_of_image, points, tracks, refine_config), IntrinsicsDecision(
@@ -352,6 +364,15 @@ def select_intrinsics(
                 reasons.append(
                     f"{name} fit rejected: the focal is not determined (from {cams.params[0, 0]:.1f} px it "
                     f"reaches {f_a[0]:.1f} px, placed and adjusted again from there {f_b[0]:.1f} px)"
+                )
+                continue
+        if cfg.ba.refine_focal and informed_prior is not None:
+            watch = np.asarray(informed_prior, dtype=bool) & ~from_pairs
+            drift = np.abs(np.log(ref.cameras.params[:, 0] / cams.params[:, 0]))[watch]
+            if drift.size and not np.max(drift) <= np.log1p(config.exif_focal_tolerance):
+                reasons.append(
+                    f"{name} fit rejected: the focal leaves its EXIF value by {100 * np.expm1(np.max(drift)):.0f} % "
+                    "where the pairs do not determine it"
                 )
                 continue
         chosen, chosen_config = ref, cfg

@@ -409,16 +409,17 @@ def _focal_from_pairs(
     if determined[np.unique(cams)].all() or cameras.num_cameras == 1:
         return determined
     with_F = [m for m in matches if m.F is not None]
+    exif = np.isfinite(images.focal_priors) if images.focal_priors is not None else np.zeros_like(determined)
     _, found = calibrate_across_cameras(
         cameras.params[:, 0],
-        determined,
+        determined | exif,  # an EXIF focal anchors the others, but is not determined by the pairs
         cameras.sizes,
         np.array([cams[m.i] for m in with_F], dtype=np.int64),
         np.array([cams[m.j] for m in with_F], dtype=np.int64),
         [m.F for m in with_F],
         [float(m.uv_i.shape[0]) for m in with_F],
     )
-    return found
+    return np.where(exif, determined, found)
 
 
 def _unregister_unsupported(ref: RefineResult, images: ImageSet, config: PipelineConfig):
@@ -720,6 +721,7 @@ def _run_pipeline(images: ImageSet, config: PipelineConfig, progress, executor: 
                 _focal_from_pairs(images, matches, predictions, cameras),
                 config.intrinsics_selection,
                 None if sample is None else partial(start, sampled=True),
+                None if images.focal_priors is None else np.isfinite(images.focal_priors),
             )
             warnings += [f"intrinsics: {r}" for r in decision.reasons]
             # what the capture does not determine stays held; the principal point is freed only

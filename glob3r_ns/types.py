@@ -95,6 +95,9 @@ class ImageSet:
     ordered: whether the input is a sequence (video, numbered frames) rather than a set.
     camera_of_image: (N,) int, camera index of each image (all 0 for a shared camera).
     known_cameras: intrinsics given by the user at working resolution, or None (estimate).
+    focal_priors: (C,) float focal of each camera from its files' EXIF, in working-resolution
+        pixels, NaN for a camera whose files carry none; None when no file does. A start for
+        self-calibration, not a known camera (it is refined like any focal).
     """
 
     root: Path
@@ -105,6 +108,7 @@ class ImageSet:
     ordered: bool
     camera_of_image: np.ndarray
     known_cameras: Cameras | None = None
+    focal_priors: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.names)

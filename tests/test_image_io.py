@@ -326,3 +326,32 @@ def test_real_nerf_synthetic_rgba():
     np.testing.assert_array_equal(s.images[0][0, 0], [255, 255, 255])  # transparent -> white
     np.testing.assert_allclose(s.scales, 0.125)
     np.testing.assert_array_equal(s.camera_of_image, 0)
+
+
+def _exif_focal(f_mm: float, px_per_mm: float) -> Image.Exif:
+    """EXIF with FocalLength and FocalPlaneXResolution in pixels per mm (unit 4)."""
+    exif = Image.Exif()
+    sub = exif.get_ifd(0x8769)
+    sub[0x920A] = f_mm  # FocalLength (mm)
+    sub[0xA20E] = px_per_mm  # FocalPlaneXResolution
+    sub[0xA210] = 4  # FocalPlaneResolutionUnit: mm
+    return exif
+
+
+def test_cameras_split_by_exif_focal_and_kept_as_priors(tmp_path):
+    """Same size, two zoom settings and one file without EXIF: three cameras; each EXIF focal is
+    the camera's prior at working resolution (half size here)."""
+    arr = np.full((40, 60, 3), 128, np.uint8)
+    _save(tmp_path / "a.jpg", arr, exif=_exif_focal(4.0, 10.0), quality=95)  # 40 px
+    _save(tmp_path / "b.jpg", arr, exif=_exif_focal(4.0, 10.0), quality=95)
+    _save(tmp_path / "c.jpg", arr, exif=_exif_focal(8.0, 10.0), quality=95)  # 80 px: zoomed
+    _save(tmp_path / "d.jpg", arr, quality=95)
+    s = load_image_set(tmp_path, max_size=30)
+    np.testing.assert_array_equal(s.camera_of_image, [0, 0, 1, 2])
+    np.testing.assert_allclose(s.focal_priors[:2], [20.0, 40.0])
+    assert np.isnan(s.focal_priors[2])
+    assert load_image_set(tmp_path, max_size=None).focal_priors[0] == pytest.approx(40.0)
+    for p in ("a.jpg", "b.jpg", "c.jpg"):
+        (tmp_path / p).unlink()
+    _save(tmp_path / "e.jpg", arr, quality=95)
+    assert load_image_set(tmp_path).focal_priors is None  # no file has one

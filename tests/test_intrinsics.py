@@ -238,3 +238,31 @@ def test_focal_hypotheses_and_fixed_point_only_for_cameras_the_pairs_left_undete
     both = np.array(both[:n_h])
     np.testing.assert_allclose(both[:, 0], both[:, 1])
     np.testing.assert_allclose(both[:, 0] / cams.params[0, 0], IntrinsicsConfig().focal_hypotheses)
+
+
+@pytest.mark.slow
+def test_forward_motion_with_an_exif_focal_keeps_it(tmp_path):
+    """The forward drive above, its frames saved as JPEG with the true focal in EXIF (what a phone
+    writes): the focal starts there, no hypothesis moves it, and it stays within 1 % of the truth."""
+    from PIL import Image
+
+    true_f = 200.0
+    scene = render_scene(
+        SyntheticConfig(num_images=12, width=320, height=240, seed=3, trajectory="forward", focal=true_f)
+    )
+    write_scene(scene, tmp_path)
+    jpgs = tmp_path / "jpg"
+    jpgs.mkdir()
+    for i, name in enumerate(scene.names):
+        exif = Image.Exif()
+        sub = exif.get_ifd(0x8769)
+        sub[0x920A], sub[0xA20E], sub[0xA210] = 4.0, true_f / 4.0, 4  # 4 mm at 50 px/mm
+        Image.fromarray(scene.images[i]).save(jpgs / name.replace(".png", ".jpg"), exif=exif, quality=95)
+    result = reconstruct(jpgs, None, PipelineConfig(depth=False))
+    rec = result.reconstruction
+    assert result.images.focal_priors is not None and result.images.focal_priors[0] == pytest.approx(true_f)
+    assert abs(rec.cameras.params[0, 0] / true_f - 1) < 0.01, rec.cameras.params[0]
+    gt = load_ground_truth(tmp_path / "transforms.json")
+    names = [n.replace(".jpg", ".png") for n in rec.names]
+    m = pose_metrics(names, rec.poses, gt, focal_pred=rec.cameras.params[rec.camera_of_image, 0])
+    assert m.num_registered == 12 and m.auc30 > 0.97, m

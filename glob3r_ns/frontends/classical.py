@@ -613,7 +613,10 @@ class ClassicalFrontend:
 
     # ---- intrinsics -----------------------------------------------------------------------
     def intrinsics(self, images: ImageSet) -> dict[int, np.ndarray]:
-        """camera index -> (3, 3) K: the known cameras, or self-calibrated from verified pairs so far."""
+        """camera index -> (3, 3) K: the known cameras, else the EXIF focal where the files have
+        one (``ImageSet.focal_priors``), else self-calibrated from the verified pairs so far (a
+        camera's own pairs, then the pairs between cameras, anchored on the cameras already
+        calibrated)."""
         cfg = self.config
         if images.known_cameras is not None:
             return {c: images.known_cameras.K(c) for c in range(images.known_cameras.num_cameras)}
@@ -622,10 +625,14 @@ class ClassicalFrontend:
         focal = np.zeros(int(cams.max()) + 1)
         determined = np.zeros(focal.shape[0], dtype=bool)
         sizes = np.zeros((focal.shape[0], 2))
+        exif = images.focal_priors if images.focal_priors is not None else np.full(focal.shape[0], np.nan)
         for c in cameras:
             first = int(np.flatnonzero(cams == c)[0])
             w, h = images.size(first)
             sizes[c] = (w, h)
+            if np.isfinite(exif[c]):  # the files' EXIF focal: the start, as COLMAP's prior focal
+                focal[c], determined[c] = exif[c], True
+                continue
             Fs, ws, planar_Fs, planar_ws = [], [], [], []
             for (a, b), g in self._pairs.items():
                 if g is not None and g.F is not None and cams[a] == c and cams[b] == c:
