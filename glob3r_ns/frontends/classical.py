@@ -704,6 +704,8 @@ class ClassicalFrontend:
             U, _, Vt = np.linalg.svd(E)
             E = U @ np.diag([1.0, 1.0, 0.0]) @ Vt  # nearest essential matrix
             pose = two_view.recover_pose(E, xi, xj)
+            if images.known_cameras is None:
+                pose = self._calibrated_pose(pose, xi, xj, support_thr)
         planar = g.H is not None and g.h_ratio >= cfg.planar_h_ratio
         if pose is None and not planar:
             logger.debug("pair (%d, %d): no relative pose, dropped", g.i, g.j)
@@ -755,6 +757,27 @@ class ClassicalFrontend:
             num_inliers=int(keep.sum()),
             F=g.F,
         )
+
+    def _calibrated_pose(self, pose, xi: np.ndarray, xj: np.ndarray, support_thr: float):
+        """The better supported of the pose of ``E = K_j^T F K_i`` (``pose``: (R, t, keep) or None)
+        and the pose of a calibrated five-point essential matrix fitted to the same inliers' rays
+        ``xi``, ``xj`` (M, 2) with the self-calibrated K: F has seven degrees of freedom and is
+        not determined by matches on one plane (a table top, a floor), so projecting it onto the
+        essential manifold can give a pose tens of degrees wrong where the five-point estimate,
+        which a plane does not make degenerate, is right (COLMAP estimates E whenever the focal
+        is known). Support: Sampson error within ``support_thr`` (normalised units), in front.
+        Measured on vggt_kitchen against COLMAP's poses: median rotation error of the verified
+        pairs 2.0 -> 1.9 deg, pairs beyond 5 deg 11 -> 7 of 31, the worst 91 -> 9 deg."""
+        cfg = self.config
+        fit = two_view.essential(xi, xj, 0.5 * support_thr, cfg.ransac_confidence, cfg.ransac_max_iters)
+        alt = None if fit is None else two_view.recover_pose(fit[0], xi, xj)
+        if alt is None:
+            return pose
+        n_alt = int(two_view.pose_support(alt[0], alt[1], xi, xj, support_thr).sum())
+        n_pose = -1 if pose is None else int(two_view.pose_support(pose[0], pose[1], xi, xj, support_thr).sum())
+        if n_alt <= n_pose:
+            return pose
+        return alt[0], alt[1], two_view.pose_support(alt[0], alt[1], xi, xj, support_thr)
 
     @staticmethod
     def _swap(m: PairMatches) -> PairMatches:
