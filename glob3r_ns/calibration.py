@@ -48,6 +48,7 @@ __all__ = [
     "focal_cost",
     "focal_is_determined",
     "informative_pairs",
+    "shared_focal",
 ]
 
 
@@ -160,7 +161,28 @@ def estimate_shared_focal(
     min_informative: int = 3,
     min_informative_fraction: float = 0.2,
 ) -> float:
-    """Focal length in pixels of one camera shared by all pairs.
+    """Focal length in pixels of one camera shared by all pairs (``shared_focal``'s focal)."""
+    return shared_focal(
+        F_list, weights, width, height, min_factor, max_factor, grid, cap, prior_factor, min_informative,
+        min_informative_fraction,
+    )[0]
+
+
+def shared_focal(
+    F_list: Sequence[np.ndarray],
+    weights: Sequence[float] | np.ndarray | None,
+    width: int,
+    height: int,
+    min_factor: float = 0.3,
+    max_factor: float = 5.0,
+    grid: int = 120,
+    cap: float = 0.5,
+    prior_factor: float = 1.2,
+    min_informative: int = 3,
+    min_informative_fraction: float = 0.2,
+) -> tuple[float, bool]:
+    """Focal length in pixels of one camera shared by all pairs, and whether the pairs determine
+    it (``focal_is_determined``; else the focal is the prior).
 
     F_list: fundamental matrices (3, 3) between images of that camera, ``x_j^T F x_i = 0`` in
         pixels (+0.5 convention); any scale.
@@ -181,7 +203,7 @@ def estimate_shared_focal(
     C = _cost_matrix(F, width, height, log_f)  # computed once: informativeness and the shared cost
     useful = _informative(C, log_f, F, width, height, FIT_MAX, CONTRAST)
     if not _enough(useful, min_informative, min_informative_fraction):
-        return prior_factor * float(max(width, height))
+        return prior_factor * float(max(width, height)), False
     F, w = F[useful], w[useful]
 
     def total(v: float) -> float:
@@ -192,7 +214,7 @@ def estimate_shared_focal(
     lo, hi = log_f[max(k - 1, 0)], log_f[min(k + 1, grid - 1)]
     res = minimize_scalar(total, bounds=(lo, hi), method="bounded", options={"xatol": 1e-6})
     best = float(res.x) if res.fun <= costs[k] else float(log_f[k])
-    return float(np.exp(best))
+    return float(np.exp(best)), True
 
 
 def _cross_cost(

@@ -75,7 +75,7 @@ import torch
 
 from glob3r_ns import two_view
 from glob3r_ns.bundle_adjustment import _pairs_within_groups
-from glob3r_ns.calibration import calibrate_across_cameras, estimate_shared_focal, focal_is_determined
+from glob3r_ns.calibration import calibrate_across_cameras, shared_focal
 from glob3r_ns.geometry import project_to_so3, relative_pose
 from glob3r_ns.spill import SpillStore
 from glob3r_ns.tracks import build_tracks
@@ -385,6 +385,8 @@ class ClassicalFrontend:
         self._ready: dict[tuple[int, int], tuple[PairGeometry | None, int | None]] = {}
         self._shared_features: dict[int, object] = {}
         self._shared_images: dict[int, object] = {}
+        # camera -> whether its focal is calibrated (pairs or EXIF), from the last ``intrinsics``
+        self._calibrated: dict[int, bool] = {}
 
     # ---- features -------------------------------------------------------------------------
     def features(self, images: ImageSet, i: int) -> Features:
@@ -643,7 +645,7 @@ class ClassicalFrontend:
             if len(Fs) < cfg.min_calibration_pairs:
                 Fs, ws = Fs + planar_Fs, ws + planar_ws
             if Fs:
-                focal[c] = estimate_shared_focal(
+                focal[c], determined[c] = shared_focal(
                     Fs,
                     ws,
                     w,
@@ -651,9 +653,6 @@ class ClassicalFrontend:
                     cfg.focal_min_factor,
                     cfg.focal_max_factor,
                     prior_factor=cfg.default_focal_factor,
-                )
-                determined[c] = len(cameras) > 1 and focal_is_determined(
-                    Fs, w, h, cfg.focal_min_factor, cfg.focal_max_factor
                 )
             else:
                 focal[c] = cfg.default_focal_factor * max(w, h)
@@ -665,7 +664,7 @@ class ClassicalFrontend:
                 if g is not None and g.F is not None and not (g.H is not None and g.h_ratio >= cfg.planar_h_ratio)
             ]
             if pairs:
-                focal, _ = calibrate_across_cameras(
+                focal, determined = calibrate_across_cameras(
                     focal,
                     determined,
                     sizes,
@@ -676,6 +675,7 @@ class ClassicalFrontend:
                     cfg.focal_min_factor,
                     cfg.focal_max_factor,
                 )
+        self._calibrated = {c: bool(determined[c]) for c in cameras}
         out: dict[int, np.ndarray] = {}
         for c in cameras:
             w, h = sizes[c]
@@ -704,7 +704,8 @@ class ClassicalFrontend:
             U, _, Vt = np.linalg.svd(E)
             E = U @ np.diag([1.0, 1.0, 0.0]) @ Vt  # nearest essential matrix
             pose = two_view.recover_pose(E, xi, xj)
-            if images.known_cameras is None:
+            cams = (int(images.camera_of_image[g.i]), int(images.camera_of_image[g.j]))
+            if images.known_cameras is None and all(self._calibrated.get(c, False) for c in cams):
                 pose = self._calibrated_pose(pose, xi, xj, support_thr)
         planar = g.H is not None and g.h_ratio >= cfg.planar_h_ratio
         if pose is None and not planar:
@@ -761,7 +762,10 @@ class ClassicalFrontend:
     def _calibrated_pose(self, pose, xi: np.ndarray, xj: np.ndarray, support_thr: float):
         """The better supported of the pose of ``E = K_j^T F K_i`` (``pose``: (R, t, keep) or None)
         and the pose of a calibrated five-point essential matrix fitted to the same inliers' rays
-        ``xi``, ``xj`` (M, 2) with the self-calibrated K: F has seven degrees of freedom and is
+        ``xi``, ``xj`` (M, 2) with the self-calibrated K, for pairs of cameras whose focal the pairs
+        (or EXIF) determine (with an uninformed prior focal, as on an orbit, the calibrated fit
+        would fit the wrong K: on nerf_synthetic_lego it let flipped pairs through, AUC@30 0.798
+        -> 0.617). F has seven degrees of freedom and is
         not determined by matches on one plane (a table top, a floor), so projecting it onto the
         essential manifold can give a pose tens of degrees wrong where the five-point estimate,
         which a plane does not make degenerate, is right (COLMAP estimates E whenever the focal
