@@ -239,3 +239,40 @@ def test_lego_exhaustive_window_is_connected_and_mostly_right():
     # triangle check, or, on no triangle, by the closure check, which only keeps one where that
     # would split the window
     assert np.sum(errs > 90.0) == 0, np.sort(errs)[-10:]
+
+
+def test_calibrated_five_point_pose_beats_the_projection_of_F_on_few_shallow_matches():
+    """25 matches of a shallow scene (0.5 m of depth at 5 m, 0.7 px noise), as a wide-baseline pair
+    of a hand-held capture gives: F (seven degrees of freedom) is poorly determined and the pose
+    of its projection onto the essential manifold is off by up to several degrees; the calibrated
+    five-point pose that ``_calibrated_pose`` keeps when it is better supported is closer (measured
+    over 10 draws: median 1.47 -> 0.94 deg, worst 5.81 -> 1.61 deg)."""
+    from glob3r_ns import two_view
+
+    f, W, H = 600.0, 640, 480
+    K = np.array([[f, 0, W / 2], [0, f, H / 2], [0, 0, 1.0]])
+    fe_err, kept_err = [], []
+    for seed in range(10):
+        rng = np.random.default_rng(seed)
+        X = np.c_[rng.uniform(-1.5, 1.5, (25, 2)), rng.uniform(5, 5.5, 25)]
+        R_ji = so3_exp(rng.normal(0, 0.3, 3))
+        t_ji = rng.normal(0, 1, 3)
+        t_ji /= np.linalg.norm(t_ji)
+        xc = X @ R_ji.T + t_ji
+        if xc[:, 2].min() < 1:
+            continue
+        ui, uj = X @ K.T, xc @ K.T
+        ui = ui[:, :2] / ui[:, 2:] + rng.normal(0, 0.7, (25, 2))
+        uj = uj[:, :2] / uj[:, 2:] + rng.normal(0, 0.7, (25, 2))
+        F, inl = two_view.fundamental(ui, uj, 1.5, 0.999, 2000)
+        xi = cv2.undistortPoints(ui[inl].reshape(-1, 1, 2), K, None).reshape(-1, 2)
+        xj = cv2.undistortPoints(uj[inl].reshape(-1, 1, 2), K, None).reshape(-1, 2)
+        U, _, Vt = np.linalg.svd(K.T @ F @ K)
+        fe = two_view.recover_pose(U @ np.diag([1.0, 1.0, 0.0]) @ Vt, xi, xj)
+        R, t, keep = ClassicalFrontend()._calibrated_pose(fe, xi, xj, 3.0 / f)
+        fe_err.append(float(rotation_angle_deg(fe[0] @ R_ji.T)))
+        kept_err.append(float(rotation_angle_deg(R @ R_ji.T)))
+        assert keep.dtype == bool and keep.shape == (xi.shape[0],) and keep.mean() > 0.8
+    assert len(kept_err) >= 8
+    assert np.median(kept_err) < 0.7 * np.median(fe_err), (kept_err, fe_err)
+    assert max(kept_err) < 2.5 and max(kept_err) < max(fe_err), (kept_err, fe_err)
