@@ -269,7 +269,7 @@ def test_calibrated_five_point_pose_beats_the_projection_of_F_on_few_shallow_mat
         xj = cv2.undistortPoints(uj[inl].reshape(-1, 1, 2), K, None).reshape(-1, 2)
         U, _, Vt = np.linalg.svd(K.T @ F @ K)
         fe = two_view.recover_pose(U @ np.diag([1.0, 1.0, 0.0]) @ Vt, xi, xj)
-        R, t, keep = ClassicalFrontend()._calibrated_pose(fe, xi, xj, 3.0 / f)
+        R, _, keep = ClassicalFrontend()._calibrated_pose(fe, xi, xj, 3.0 / f)
         fe_err.append(float(rotation_angle_deg(fe[0] @ R_ji.T)))
         kept_err.append(float(rotation_angle_deg(R @ R_ji.T)))
         assert keep.dtype == bool and keep.shape == (xi.shape[0],) and keep.mean() > 0.8
