@@ -656,6 +656,11 @@ class ClassicalFrontend:
                 )
             else:
                 focal[c] = cfg.default_focal_factor * max(w, h)
+        # the five-point pose (``_calibrated_pose``) for cameras calibrated by their own pairs or
+        # EXIF; across cameras the focals' common scale is weakly determined (on the Sacre Coeur
+        # photos 0.7-0.9x COLMAP's), and a calibrated fit with that K moved 7 of 10 views from
+        # 0.26-0.50 to 0.66-1.21 deg off COLMAP's
+        self._calibrated = {c: bool(determined[c]) for c in cameras}
         if len(cameras) > 1 and not determined[cameras].all():
             # a camera per image size (a photo collection): the pairs between cameras
             pairs = [
@@ -675,7 +680,6 @@ class ClassicalFrontend:
                     cfg.focal_min_factor,
                     cfg.focal_max_factor,
                 )
-        self._calibrated = {c: bool(determined[c]) for c in cameras}
         out: dict[int, np.ndarray] = {}
         for c in cameras:
             w, h = sizes[c]
@@ -762,8 +766,8 @@ class ClassicalFrontend:
     def _calibrated_pose(self, pose, xi: np.ndarray, xj: np.ndarray, support_thr: float):
         """The better supported of the pose of ``E = K_j^T F K_i`` (``pose``: (R, t, keep) or None)
         and the pose of a calibrated five-point essential matrix fitted to the same inliers' rays
-        ``xi``, ``xj`` (M, 2) with the self-calibrated K, for pairs of cameras whose focal the pairs
-        (or EXIF) determine (with an uninformed prior focal, as on an orbit, the calibrated fit
+        ``xi``, ``xj`` (M, 2) with the self-calibrated K, for pairs of cameras whose focal their own
+        pairs (or EXIF) determine (with an uninformed prior focal, as on an orbit, the calibrated fit
         would fit the wrong K: on nerf_synthetic_lego it let flipped pairs through, AUC@30 0.798
         -> 0.617). F has seven degrees of freedom and is
         not determined by matches on one plane (a table top, a floor), so projecting it onto the
