@@ -783,7 +783,7 @@ class ClassicalFrontend:
             return pose
         n_alt = int(two_view.pose_support(alt[0], alt[1], xi, xj, support_thr).sum())
         n_pose = -1 if pose is None else int(two_view.pose_support(pose[0], pose[1], xi, xj, support_thr).sum())
-        if n_alt <= n_pose:
+        if n_alt <= n_pose + max(2, int(0.05 * n_pose)):  # clearly better, as a homography must be
             return pose
         return alt[0], alt[1], two_view.pose_support(alt[0], alt[1], xi, xj, support_thr)
 
