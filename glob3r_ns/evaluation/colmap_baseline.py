@@ -42,8 +42,9 @@ class ColmapResult:
     names: (N,) every input image, relative to ``image_dir``, in natural order.
     poses: ``cam_from_world`` OpenCV, R (N, 3, 3), t (N, 3), registered (N,) (identity rows for
         unregistered images).
-    cameras: the shared camera (C == 1), OpenCV-layout params at the image files' resolution.
-    camera_of_image: (N,) int, all 0.
+    cameras: the registered images' cameras (one with ``single_camera``), OpenCV-layout params at the
+        image files' resolution.
+    camera_of_image: (N,) int index into cameras (all 0 with one shared camera; unregistered 0).
     num_registered: images in the chosen model.
     timings: seconds of "extraction", "matching", "mapping" and "total" (their sum).
     model_dir: folder of the chosen model (COLMAP binary format), or None if mapping failed.
@@ -97,6 +98,7 @@ def run_colmap(
     max_num_features: int = 8192,
     num_threads: int = -1,
     image_names: list[str] | None = None,
+    single_camera: bool = True,
 ) -> ColmapResult:
     """Reconstruct ``image_dir`` with pycolmap; SIFT + exhaustive matching + ``mapper``.
 
@@ -108,6 +110,9 @@ def run_colmap(
     max_num_features: SIFT features per image (COLMAP default 8192).
     num_threads: CPU threads (-1 = all).
     image_names: a subset of the folder (relative paths); default every image in it.
+    single_camera: one camera for every image (the benchmarks' posed sets); False: COLMAP's
+        ``CameraMode.AUTO`` (a camera per image size and EXIF focal, as for a photo collection),
+        and the result's cameras are those of the registered images (``camera_of_image``).
     """
     import pycolmap
 
@@ -140,7 +145,7 @@ def run_colmap(
         database,
         image_dir,
         image_names=names,
-        camera_mode=pycolmap.CameraMode.SINGLE,
+        camera_mode=pycolmap.CameraMode.SINGLE if single_camera else pycolmap.CameraMode.AUTO,
         reader_options=reader,
         extraction_options=extraction,
     )
@@ -173,6 +178,8 @@ def run_colmap(
             model_dir.mkdir(parents=True, exist_ok=True)
             rec.write(model_dir)
         row_of = {name: k for k, name in enumerate(names)}
+        camera_ids: list[int] = []
+        camera_of_image = np.zeros(n, dtype=np.int64)
         for image_id in rec.reg_image_ids():
             image = rec.image(image_id)
             k = row_of.get(image.name)
@@ -182,15 +189,19 @@ def run_colmap(
             R[k] = np.asarray(pose.rotation.matrix(), dtype=np.float64)
             t[k] = np.asarray(pose.translation, dtype=np.float64)
             registered[k] = True
-        camera = rec.camera(rec.image(rec.reg_image_ids()[0]).camera_id)
-        params = colmap_camera_to_opencv(camera)[None]
-        sizes = np.array([[camera.width, camera.height]])
+            if image.camera_id not in camera_ids:
+                camera_ids.append(image.camera_id)
+            camera_of_image[k] = camera_ids.index(image.camera_id)
+        cams = [rec.camera(c) for c in camera_ids]
+        params = np.stack([colmap_camera_to_opencv(c) for c in cams])
+        sizes = np.array([[c.width, c.height] for c in cams])
     else:
         logger.warning("%s: COLMAP %s mapping registered no image", image_dir, mapper)
         w, h = _image_size(image_dir / names[0])
         f = 1.2 * max(w, h)  # COLMAP's initial focal guess
         params = np.array([[f, f, w / 2, h / 2, 0, 0, 0, 0]], dtype=np.float64)
         sizes = np.array([[w, h]])
+        camera_of_image = np.zeros(n, dtype=np.int64)
     try:
         model_enum = CameraModel(camera_model)
     except ValueError:
@@ -199,7 +210,7 @@ def run_colmap(
         names=names,
         poses=Poses(R=R, t=t, registered=registered),
         cameras=Cameras(params=params, sizes=sizes, model=model_enum),
-        camera_of_image=np.zeros(n, dtype=np.int64),
+        camera_of_image=camera_of_image,
         num_registered=int(registered.sum()),
         timings=timings,
         model_dir=model_dir,
