@@ -6,7 +6,7 @@ from rich.console import Console
 from rich.progress import BarColumn, Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
-__all__ = ["CONSOLE", "make_progress", "pose_error_table", "stage_time_table"]
+__all__ = ["CONSOLE", "camera_summary", "make_progress", "pose_error_table", "stage_time_table"]
 
 CONSOLE = Console(width=120)
 
@@ -50,3 +50,29 @@ def stage_time_table(timings: dict[str, float], total_s: float) -> Table:
         table.add_row(name, f"{sec:.2f}")
     table.add_row("[bold]total[/bold]", f"[bold]{total_s:.2f}[/bold]")
     return table
+
+
+def camera_summary(result) -> str:
+    """One line on the cameras of a ``pipeline.PipelineResult``: how many, their focal lengths in
+    pixels of the original files, and where the start came from (given, EXIF, the image pairs)."""
+    import numpy as np
+
+    rec, images = result.reconstruction, result.images
+    used = np.unique(rec.camera_of_image[rec.poses.registered]) if rec.poses.registered.any() else []
+    scale = {int(c): float(images.scales[np.flatnonzero(images.camera_of_image == c)[0]]) for c in used}
+    focals = [float(rec.cameras.params[c, 0]) / scale[int(c)] for c in used]
+    if not focals:
+        return "cameras: none registered"
+    if images.known_cameras is not None:
+        source = "given"
+    elif images.focal_priors is not None and np.isfinite(images.focal_priors).any():
+        source = f"EXIF for {int(np.isfinite(images.focal_priors[used]).sum())} of {len(focals)}, else the image pairs"
+    else:
+        source = "self-calibrated from the image pairs"
+    span = f"{focals[0]:.1f} px" if len(focals) == 1 else f"{min(focals):.1f}-{max(focals):.1f} px"
+    k1 = rec.cameras.params[used, 4] if rec.cameras.params.shape[1] > 4 else np.zeros(len(focals))
+    return (
+        f"{len(focals)} camera{'s' if len(focals) > 1 else ''} ({rec.cameras.model.value}): focal {span}"
+        f" (original resolution; start: {source}), k1 {np.min(k1):+.3f}"
+        + (f" to {np.max(k1):+.3f}" if len(focals) > 1 else "")
+    )

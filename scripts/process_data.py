@@ -53,7 +53,13 @@ from glob3r_ns.scripts.cli import (
     error,
     process_data_entrypoint,
 )
-from glob3r_ns.scripts.console import CONSOLE, make_progress, pose_error_table, stage_time_table
+from glob3r_ns.scripts.console import (
+    CONSOLE,
+    camera_summary,
+    make_progress,
+    pose_error_table,
+    stage_time_table,
+)
 from rich.markup import escape
 
 from glob3r_ns.export import copy_image_upright, export_reconstruction, write_downscales
@@ -430,6 +436,7 @@ class ProcessGlob3r:
             f"{export.num_points} points; mean reprojection error {export.mean_reprojection_error:.3f} px "
             f"(full resolution); windows: {result.plan.mode} ({len(result.plan.windows)})"
         )
+        CONSOLE.print(camera_summary(result))
         original = {new: old for old, new in renamed.items()}  # the user's names of the copies
         if export.unregistered:
             names = ", ".join(original.get(n, n) for n in export.unregistered)

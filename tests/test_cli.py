@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 
@@ -23,6 +24,10 @@ def test_demo_on_the_embedded_scene(tmp_path):
     assert res.returncode == 0, res.stdout + res.stderr
     assert "Pose error against the known cameras" in res.stdout
     assert "Registered 8 of 8 images" in res.stdout
+    # the camera line: one camera, its focal (the demo's is 0.875 * 320 px) and where it came from
+    found = re.search(r"1 camera \((\w+)\): focal ([0-9.]+) px \(original resolution; start: self-calibrated", res.stdout)
+    assert found is not None, res.stdout
+    assert abs(float(found.group(2)) / 280.0 - 1) < 0.02, found.group(0)
     assert "ns-train nerfacto --data" in res.stdout
     meta = json.loads((out / "transforms.json").read_text())
     assert len(meta["frames"]) == 8 and meta["ply_file_path"] == "sparse_pc.ply"
