@@ -48,7 +48,6 @@ __all__ = [
     "focal_cost",
     "focal_is_determined",
     "informative_pairs",
-    "shared_focal",
 ]
 
 
@@ -149,26 +148,6 @@ def focal_is_determined(
 
 
 def estimate_shared_focal(
-    F_list: Sequence[np.ndarray],
-    weights: Sequence[float] | np.ndarray | None,
-    width: int,
-    height: int,
-    min_factor: float = 0.3,
-    max_factor: float = 5.0,
-    grid: int = 120,
-    cap: float = 0.5,
-    prior_factor: float = 1.2,
-    min_informative: int = 3,
-    min_informative_fraction: float = 0.2,
-) -> float:
-    """Focal length in pixels of one camera shared by all pairs (``shared_focal``'s focal)."""
-    return shared_focal(
-        F_list, weights, width, height, min_factor, max_factor, grid, cap, prior_factor, min_informative,
-        min_informative_fraction,
-    )[0]
-
-
-def shared_focal(
     F_list: Sequence[np.ndarray],
     weights: Sequence[float] | np.ndarray | None,
     width: int,

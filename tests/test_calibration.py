@@ -36,7 +36,8 @@ def _random_pairs(rng, n_pairs, f):
 def test_noise_free_focal_recovered(f):
     rng = np.random.default_rng(0)
     pairs = _random_pairs(rng, 10, f)
-    est = estimate_shared_focal([p[0] for p in pairs], None, W, H)
+    est, determined = estimate_shared_focal([p[0] for p in pairs], None, W, H)
+    assert determined
     assert abs(est - f) / f < 1e-3
     assert focal_cost(f, np.array([p[0] for p in pairs]), np.ones(10), W, H) < 1e-8
 
@@ -56,7 +57,7 @@ def test_noisy_focal_recovered_with_outlier_pairs():
         U, S, Vt = np.linalg.svd(M)
         F_list.append(U @ np.diag([S[0], S[1], 0]) @ Vt)
         weights.append(40.0)
-    est = estimate_shared_focal(F_list, weights, W, H)
+    est, _ = estimate_shared_focal(F_list, weights, W, H)
     assert abs(est - f) / f < 0.05
 
 
@@ -95,7 +96,7 @@ def test_orbit_is_degenerate_and_prior_decides():
     F = np.array(F_list)
     for trial in (300.0, 1000.0, 3000.0):  # flat data term
         assert focal_cost(trial, F, np.ones(len(F)), W, H) < 1e-9
-    est = estimate_shared_focal(F_list, None, W, H, prior_factor=1.2)
+    est, _ = estimate_shared_focal(F_list, None, W, H, prior_factor=1.2)
     assert abs(est - 1.2 * max(W, H)) < 1.0
 
 
@@ -119,7 +120,7 @@ def test_noisy_orbit_falls_back_to_the_prior():
                 uv.append(x[:, :2] / x[:, 2:] + rng.normal(0, 0.5, (300, 2)))
             F, _ = cv2.findFundamentalMat(uv[0], uv[1], cv2.FM_8POINT)
             F_list.append(F)
-    assert estimate_shared_focal(F_list, None, W, H, prior_factor=1.2) == pytest.approx(1.2 * max(W, H))
+    assert estimate_shared_focal(F_list, None, W, H, prior_factor=1.2) == (pytest.approx(1.2 * max(W, H)), False)
 
 
 def _look_at(centre: np.ndarray, target: np.ndarray, roll: float) -> tuple[np.ndarray, np.ndarray]:

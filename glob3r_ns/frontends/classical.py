@@ -75,7 +75,7 @@ import torch
 
 from glob3r_ns import two_view
 from glob3r_ns.bundle_adjustment import _pairs_within_groups
-from glob3r_ns.calibration import calibrate_across_cameras, shared_focal
+from glob3r_ns.calibration import calibrate_across_cameras, estimate_shared_focal
 from glob3r_ns.geometry import project_to_so3, relative_pose
 from glob3r_ns.spill import SpillStore
 from glob3r_ns.tracks import build_tracks
@@ -645,7 +645,7 @@ class ClassicalFrontend:
             if len(Fs) < cfg.min_calibration_pairs:
                 Fs, ws = Fs + planar_Fs, ws + planar_ws
             if Fs:
-                focal[c], determined[c] = shared_focal(
+                focal[c], determined[c] = estimate_shared_focal(
                     Fs,
                     ws,
                     w,
