@@ -178,6 +178,14 @@ def _splat_defaults() -> tuple[str, str, str]:
     return Glob3rSplatfactoModelConfig().depth_loss_type, dp.init_subsample, dp.init_points
 
 
+def _splat_depth_setting(args) -> str:
+    """The depth loss the runs with a depth loss use, e.g. "inverse, weight 1.0 -> 0.01 (log-linear over 300 steps)"."""
+    if args.splat_depth_final is None:
+        return f"{args.splat_depth_type}, weight {args.splat_depth_mult} (constant)"
+    return (f"{args.splat_depth_type}, weight {args.splat_depth_mult} -> {args.splat_depth_final} "
+            f"(log-linear over {args.splat_steps} steps)")
+
+
 def run_splatfacto(split_json: Path, args, seed: int) -> dict[str, float]:
     """Test-view PSNR of each of ``args.splat_sides``: shipped (dense seeds + depth loss), no-loss
     (dense seeds, no depth loss), plain (sparse seeds, no depth loss); NaN for a side not run."""
@@ -190,12 +198,17 @@ def run_splatfacto(split_json: Path, args, seed: int) -> dict[str, float]:
         cfg = splatfacto_config(split_json, depth_loss_mult=mult, steps=args.splat_steps,
                                 max_init_points=args.max_points, seed=seed)
         cfg.pipeline.datamanager.dataparser.downscale_factor = args.splat_downscale
+        cfg.pipeline.model.depth_loss_type = args.splat_depth_type
+        cfg.pipeline.model.depth_loss_mult_final = args.splat_depth_final if depth else None
+        if args.splat_refine_start is not None:
+            cfg.pipeline.model.warmup_length = args.splat_refine_start
         if init is not None:
             cfg.pipeline.datamanager.dataparser.init_points = init
         init = cfg.pipeline.datamanager.dataparser.init_points
         run = train_splatfacto(cfg)
         psnr[side] = float(np.mean(test_view_psnr(run.pipeline)))
-        print(f"  splatfacto {side}: {init} seeds, depth_loss_mult {mult}: PSNR {psnr[side]:.2f}; "
+        setting = _splat_depth_setting(args) if depth else "no depth loss"
+        print(f"  splatfacto {side}: {init} seeds, {setting}: PSNR {psnr[side]:.2f}; "
               f"{run.pipeline.model.num_points} Gaussians; last losses {final_losses(run)}", flush=True)
     return psnr
 
@@ -217,6 +230,13 @@ def main() -> None:
                         help="depth-nerfacto's depth_loss_mult (default: the method's)")
     parser.add_argument("--splat-depth-mult", type=float, default=None,
                         help="glob3r-splatfacto's depth_loss_mult (default: the method's)")
+    parser.add_argument("--splat-depth-final", type=lambda v: None if v.lower() == "none" else float(v), default="default",
+                        help="glob3r-splatfacto's depth_loss_mult_final (the weight at the last step of a log-linear "
+                             "decay; 'none' = constant weight; default: the method's)")
+    parser.add_argument("--splat-depth-type", choices=["absolute", "relative", "inverse"], default=None,
+                        help="glob3r-splatfacto's depth_loss_type (default: the method's)")
+    parser.add_argument("--splat-refine-start", type=int, default=None,
+                        help="splatfacto's warmup_length (densification starts there), both sides (default: splatfacto's 500)")
     parser.add_argument("--max-points", type=int, default=3000, help="seed points kept (both sides)")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--units-only", action="store_true",
@@ -243,6 +263,14 @@ def main() -> None:
         from glob3r_ns.configs.splatfacto import Glob3rSplatfactoModelConfig
 
         args.splat_depth_mult = Glob3rSplatfactoModelConfig().depth_loss_mult
+    if args.splat_depth_final == "default":
+        from glob3r_ns.configs.splatfacto import Glob3rSplatfactoModelConfig
+
+        args.splat_depth_final = Glob3rSplatfactoModelConfig().depth_loss_mult_final
+    if args.splat_depth_type is None:
+        from glob3r_ns.configs.splatfacto import Glob3rSplatfactoModelConfig
+
+        args.splat_depth_type = Glob3rSplatfactoModelConfig().depth_loss_type
     rows: dict[str, dict[str, list]] = {}
     with tempfile.TemporaryDirectory(prefix="bench_train_depth_") as tmp:
         for out in args.data:
@@ -274,8 +302,8 @@ def main() -> None:
     print(f"\n{args.num_train} train views, test [4::8], CPU, seeds {args.seeds}; "
           f"nerfacto 1/{args.downscale} images, {args.nerf_iters} it (depth_loss_mult {args.nerf_depth_mult}), "
           f"splatfacto 1/{args.splat_downscale} images, {args.splat_steps} steps, <= {args.max_points} seed points "
-          f"init_points {_splat_defaults()[2]!r}, chosen by init_subsample {_splat_defaults()[1]!r} (depth_loss_mult {args.splat_depth_mult}, "
-          f"depth_loss_type {_splat_defaults()[0]!r})")
+          f"init_points {_splat_defaults()[2]!r}, chosen by init_subsample {_splat_defaults()[1]!r}, densification from "
+          f"step {args.splat_refine_start or 500}; depth loss {_splat_depth_setting(args)}")
     if "nerfacto" in args.methods:
         diffs = []
         print(f"nerfacto: {'set':28s} {'depth':>7s} {'plain':>7s} {'diff':>7s}")

@@ -52,7 +52,12 @@ from nerfstudio.engine.trainer import TrainerConfig
 from nerfstudio.models.splatfacto import RGB2SH, SplatfactoModel, SplatfactoModelConfig
 
 from glob3r_ns.export import CONFIDENCE_SCALE
-from glob3r_ns.splatting import confidence_weighted_depth_loss, normal_smoothness_loss, rasterize
+from glob3r_ns.splatting import (
+    confidence_weighted_depth_loss,
+    log_linear_weight,
+    normal_smoothness_loss,
+    rasterize,
+)
 
 __all__ = [
     "Glob3rSplatDataParser",
@@ -331,9 +336,17 @@ class Glob3rSplatfactoModelConfig(SplatfactoModelConfig):
 
     _target: type = field(default_factory=lambda: Glob3rSplatfactoModel)
     depth_loss_mult: float = 0.1
-    """Weight of the confidence-weighted L1 depth loss (0 = plain splatfacto)."""
-    depth_loss_type: Literal["absolute", "relative"] = "absolute"
-    """absolute: |D - D*| in scene units; relative: |D - D*| / D* (unitless)."""
+    """Weight of the confidence-weighted L1 depth loss at step 0 (0 = plain splatfacto)."""
+    depth_loss_mult_final: float | None = None
+    """Weight at step ``depth_loss_decay_steps``: the weight decays log-linearly from
+    ``depth_loss_mult`` to this and stays there (the official 3DGS depth regularisation's schedule:
+    geometry early, colour late); None = the constant ``depth_loss_mult``."""
+    depth_loss_decay_steps: int = 30000
+    """Steps of the decay (splatfacto trains 30000; set it to ``--max-num-iterations``)."""
+    depth_loss_type: Literal["absolute", "relative", "inverse"] = "absolute"
+    """absolute: |D - D*| in scene units; relative: |D - D*| / D* (unitless); inverse:
+    |1/D - 1/D*| in 1 / scene units (the official 3DGS depth regularisation's form, there on
+    blended inverse depth; here the inverse of the expected depth)."""
     min_depth_confidence: float = 0.0
     """Pixels of confidence at or below this carry no depth loss."""
     normal_smoothness_mult: float = 0.0
@@ -476,15 +489,21 @@ class Glob3rSplatfactoModel(SplatfactoModel):
             raise ValueError(f"Depth map {tuple(packed.shape[:2])} does not match the render {shape}")
         return packed[..., :1], packed[..., 1:2]
 
+    def depth_loss_weight(self, step: int | None = None) -> float:
+        """The depth loss's weight at ``step`` (default: the model's current step)."""
+        c = self.config
+        return log_linear_weight(self.step if step is None else step, c.depth_loss_mult, c.depth_loss_mult_final,
+                                 c.depth_loss_decay_steps)
+
     def get_loss_dict(self, outputs, batch, metrics_dict=None) -> dict[str, torch.Tensor]:
         loss_dict = super().get_loss_dict(outputs, batch, metrics_dict)
         if self.training and self.config.depth_loss_mult > 0:
             target, conf = self._depth_target(batch, tuple(outputs["expected_depth"].shape[:2]))
             loss = confidence_weighted_depth_loss(
                 outputs["expected_depth"], target, conf, self.config.min_depth_confidence,
-                relative=self.config.depth_loss_type == "relative",
+                kind=self.config.depth_loss_type,
             )
-            loss_dict["depth_loss"] = self.config.depth_loss_mult * loss
+            loss_dict["depth_loss"] = self.depth_loss_weight() * loss
         if self.training and self.config.normal_smoothness_mult > 0:
             image = self.get_gt_img(batch["image"])[..., :3]
             loss_dict["normal_smoothness"] = self.config.normal_smoothness_mult * normal_smoothness_loss(

@@ -35,8 +35,10 @@ import torch.nn.functional as F
 from torch import Tensor
 
 __all__ = [
+    "DepthLossType",
     "RenderMode",
     "confidence_weighted_depth_loss",
+    "log_linear_weight",
     "normal_smoothness_loss",
     "rasterize",
     "rasterize_reference",
@@ -277,12 +279,28 @@ def _composite(
     return image[..., :D], image[..., D:]
 
 
+DepthLossType = Literal["absolute", "relative", "inverse"]
+"""absolute: |D - D*| (scene units); relative: |D - D*| / D* (unitless); inverse: |1/D - 1/D*|
+(1 / scene units), the form of the official 3DGS depth regularisation (Kerbl et al. 2024)."""
+
+
 def confidence_weighted_depth_loss(
-    depth: Tensor, target: Tensor, confidence: Tensor, min_confidence: float = 0.0, relative: bool = False
+    depth: Tensor,
+    target: Tensor,
+    confidence: Tensor,
+    min_confidence: float = 0.0,
+    relative: bool = False,
+    kind: DepthLossType | None = None,
 ) -> Tensor:
-    """sum(c * |depth - target|) / sum(c) over pixels with target > 0 and c > min_confidence;
-    with ``relative``, sum(c * |depth - target| / target) / sum(c) (unitless: the same for any
-    scale of the scene, and each pixel weighted as the depth's error, which grows with depth).
+    """sum(c * r) / sum(c) over pixels with target > 0 and c > min_confidence, the residual r by
+    ``kind`` (None: "relative" if ``relative`` else "absolute"):
+
+    - "absolute": r = |depth - target| (scene units);
+    - "relative": r = |depth - target| / target (unitless: the same for any scale of the scene,
+      and each pixel weighted as the depth's error, which grows with depth);
+    - "inverse": r = |1 / depth - 1 / target| (1 / scene units; near surfaces weigh more, as in
+      disparity). ``depth`` is floored at 0.01 * target in the division, so pixels that render
+      (almost) nothing give a bounded residual and no gradient instead of an infinite one.
 
     depth, target, confidence: (H, W, 1) (or any equal shape); target 0 = no depth. Returns a
     scalar (0 with no supervised pixel). Pixels of zero confidence contribute nothing, not even
@@ -293,14 +311,36 @@ def confidence_weighted_depth_loss(
             f"depth {tuple(depth.shape)}, target {tuple(target.shape)} and confidence "
             f"{tuple(confidence.shape)} must have one shape"
         )
+    kind = kind or ("relative" if relative else "absolute")
+    if kind not in ("absolute", "relative", "inverse"):
+        raise ValueError(f"Unknown depth loss kind {kind!r}: use absolute, relative or inverse")
     weight = confidence * ((target > 0) & (confidence > min_confidence))
     total = weight.sum()
     if total <= 0:
         return depth.sum() * 0.0
-    residual = torch.where(weight > 0, (depth - target).abs(), torch.zeros_like(depth))
-    if relative:
-        residual = residual / torch.where(weight > 0, target, torch.ones_like(target))
+    safe_target = torch.where(weight > 0, target, torch.ones_like(target))
+    if kind == "inverse":
+        inv = 1.0 / torch.maximum(depth, 0.01 * safe_target)
+        residual = torch.where(weight > 0, (inv - 1.0 / safe_target).abs(), torch.zeros_like(depth))
+    else:
+        residual = torch.where(weight > 0, (depth - target).abs(), torch.zeros_like(depth))
+        if kind == "relative":
+            residual = residual / safe_target
     return (weight * residual).sum() / total
+
+
+def log_linear_weight(step: int, initial: float, final: float | None, steps: int) -> float:
+    """Weight at ``step`` of a log-linear (exponential) decay from ``initial`` at step 0 to
+    ``final`` at step ``steps``, held at ``final`` after: exp((1 - t) ln(initial) + t ln(final)),
+    t = min(step / steps, 1) (the schedule of the official 3DGS depth regularisation, there
+    1.0 -> 0.01 over training). ``final`` None: the constant ``initial``; an ``initial`` of 0
+    gives 0 (term off)."""
+    if final is None or initial == 0.0:
+        return float(initial)
+    if initial < 0 or final <= 0 or steps <= 0:
+        raise ValueError(f"log-linear weight needs initial >= 0, final > 0, steps > 0 (got {initial}, {final}, {steps})")
+    t = min(max(step / steps, 0.0), 1.0)
+    return math.exp((1.0 - t) * math.log(initial) + t * math.log(final))
 
 
 def normal_smoothness_loss(depth: Tensor, K: Tensor, image: Tensor | None = None) -> Tensor:

@@ -11,6 +11,7 @@ import torch
 
 from glob3r_ns.splatting import (
     confidence_weighted_depth_loss,
+    log_linear_weight,
     normal_smoothness_loss,
     rasterize,
     rasterize_reference,
@@ -128,6 +129,48 @@ def test_relative_depth_loss_does_not_depend_on_the_scene_scale():
     absolute = confidence_weighted_depth_loss(depth, target, conf)
     assert confidence_weighted_depth_loss(7 * depth, 7 * target, conf).item() == pytest.approx(7 * absolute.item(), rel=1e-5)
     assert confidence_weighted_depth_loss(7 * depth, 7 * target, conf, relative=True).item() == pytest.approx(rel.item(), rel=1e-5)
+
+
+def test_inverse_depth_loss_against_hand_computed_values():
+    depth = torch.tensor([[2.0], [4.0], [0.0], [3.0]])[:, None].requires_grad_(True)  # (4, 1, 1)
+    target = torch.tensor([[1.0], [2.0], [1.0], [0.0]])[:, None]
+    conf = torch.tensor([[1.0], [3.0], [0.0], [1.0]])[:, None]  # pixel 2: no confidence, 3: no depth
+    loss = confidence_weighted_depth_loss(depth, target, conf, kind="inverse")
+    # (1 * |1/2 - 1| + 3 * |1/4 - 1/2|) / (1 + 3)
+    assert loss.item() == pytest.approx((0.5 + 0.75) / 4, rel=1e-6)
+    loss.backward()
+    # d/dD |1/D - 1/D*| = sign(1/D - 1/D*) * (-1 / D^2): -(-1/4) / 4 * 1 and -(-1/16) / 4 * 3
+    assert depth.grad.flatten().tolist() == pytest.approx([1 / 16, 3 / 64, 0.0, 0.0], rel=1e-6)
+    # a pixel that renders nothing (D = 0) is floored at 0.01 D*: finite value, no gradient
+    empty = torch.zeros(1, 1, 1, requires_grad=True)
+    one = torch.ones(1, 1, 1)
+    value = confidence_weighted_depth_loss(empty, one, one, kind="inverse")
+    value.backward()
+    assert value.item() == pytest.approx(99.0) and empty.grad.item() == 0.0
+    # scaling the scene by 7 divides the inverse loss by 7
+    torch.manual_seed(3)
+    t = torch.rand(5, 6, 1) + 0.5
+    d = t * (1 + 0.1 * torch.randn(5, 6, 1))
+    c = torch.rand(5, 6, 1)
+    inv = confidence_weighted_depth_loss(d, t, c, kind="inverse")
+    assert confidence_weighted_depth_loss(7 * d, 7 * t, c, kind="inverse").item() == pytest.approx(inv.item() / 7, rel=1e-5)
+    with pytest.raises(ValueError, match="absolute, relative or inverse"):
+        confidence_weighted_depth_loss(d, t, c, kind="squared")
+
+
+def test_log_linear_weight_decays_geometrically():
+    # 1.0 -> 0.01 over 300 steps: a factor 10 every 150 steps, held after the end
+    assert log_linear_weight(0, 1.0, 0.01, 300) == pytest.approx(1.0)
+    assert log_linear_weight(75, 1.0, 0.01, 300) == pytest.approx(10**-0.5, rel=1e-9)
+    assert log_linear_weight(150, 1.0, 0.01, 300) == pytest.approx(0.1, rel=1e-9)
+    assert log_linear_weight(300, 1.0, 0.01, 300) == pytest.approx(0.01, rel=1e-9)
+    assert log_linear_weight(1000, 1.0, 0.01, 300) == pytest.approx(0.01, rel=1e-9)
+    assert log_linear_weight(100, 0.5, 0.5, 300) == pytest.approx(0.5)
+    # no final weight: constant; initial 0: off
+    assert log_linear_weight(250, 0.1, None, 300) == 0.1
+    assert log_linear_weight(0, 0.0, 0.01, 300) == 0.0
+    with pytest.raises(ValueError):
+        log_linear_weight(10, 1.0, 0.0, 300)
 
 
 def test_normal_smoothness_is_zero_on_a_plane_and_positive_on_a_crease():

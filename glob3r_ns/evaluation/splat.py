@@ -181,6 +181,7 @@ def splatfacto_config(
     dm.cache_images = "gpu"  # "to the pipeline's device" (pinned CPU memory needs CUDA)
     model = cfg.pipeline.model
     model.depth_loss_mult = depth_loss_mult
+    model.depth_loss_decay_steps = steps  # a decaying depth weight spans the run
     model.num_downscales = 0
     model.sh_degree = sh_degree
     model.sh_degree_interval = max(1, steps // (sh_degree + 1))
