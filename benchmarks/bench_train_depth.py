@@ -200,8 +200,6 @@ def run_splatfacto(split_json: Path, args, seed: int) -> dict[str, float]:
         cfg.pipeline.datamanager.dataparser.downscale_factor = args.splat_downscale
         cfg.pipeline.model.depth_loss_type = args.splat_depth_type
         cfg.pipeline.model.depth_loss_mult_final = args.splat_depth_final if depth else None
-        if args.splat_refine_start is not None:
-            cfg.pipeline.model.warmup_length = args.splat_refine_start
         if init is not None:
             cfg.pipeline.datamanager.dataparser.init_points = init
         init = cfg.pipeline.datamanager.dataparser.init_points
@@ -235,8 +233,6 @@ def main() -> None:
                              "decay; 'none' = constant weight; default: the method's)")
     parser.add_argument("--splat-depth-type", choices=["absolute", "relative", "inverse"], default=None,
                         help="glob3r-splatfacto's depth_loss_type (default: the method's)")
-    parser.add_argument("--splat-refine-start", type=int, default=None,
-                        help="splatfacto's warmup_length (densification starts there), both sides (default: splatfacto's 500)")
     parser.add_argument("--max-points", type=int, default=3000, help="seed points kept (both sides)")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--units-only", action="store_true",
@@ -303,7 +299,7 @@ def main() -> None:
           f"nerfacto 1/{args.downscale} images, {args.nerf_iters} it (depth_loss_mult {args.nerf_depth_mult}), "
           f"splatfacto 1/{args.splat_downscale} images, {args.splat_steps} steps, <= {args.max_points} seed points "
           f"init_points {_splat_defaults()[2]!r}, chosen by init_subsample {_splat_defaults()[1]!r}, densification from "
-          f"step {args.splat_refine_start or 500}; depth loss {_splat_depth_setting(args)}")
+          f"step 500; depth loss {_splat_depth_setting(args)}")
     if "nerfacto" in args.methods:
         diffs = []
         print(f"nerfacto: {'set':28s} {'depth':>7s} {'plain':>7s} {'diff':>7s}")

@@ -330,6 +330,20 @@ def test_glob3r_splatfacto_trains_on_cpu_and_its_depth_error_falls(synthetic_out
     assert bool((packed[..., 1] > 0).any()) and bool((packed[..., 1] == 0).any())
 
 
+def test_decaying_depth_weight_is_applied_at_each_step(synthetic_out):
+    from glob3r_ns.evaluation.splat import splatfacto_config, train_splatfacto
+
+    out, _ = synthetic_out
+    cfg = splatfacto_config(out, depth_loss_mult=1.0, steps=5, max_init_points=200, sh_degree=0)
+    cfg.pipeline.model.depth_loss_mult_final = 0.01
+    run = train_splatfacto(cfg)
+    assert run.pipeline.model.config.depth_loss_decay_steps == 5  # the decay spans the run
+    # the logged depth loss over the unweighted depth error (same render, same absolute form)
+    # is the step's weight: 1.0 -> 0.01 log-linearly over 5 steps
+    weights = [loss["depth_loss"] / m["depth_error"] for loss, m in zip(run.losses, run.metrics)]
+    assert weights == pytest.approx([0.01 ** (k / 5) for k in range(5)], rel=1e-4)
+
+
 def test_voxel_subsample_keeps_sparse_regions_that_a_random_subset_drops():
     from glob3r_ns.configs.splatfacto import voxel_subsample
 
