@@ -228,7 +228,7 @@ def main() -> None:
                         help="depth-nerfacto's depth_loss_mult (default: the method's)")
     parser.add_argument("--splat-depth-mult", type=float, default=None,
                         help="glob3r-splatfacto's depth_loss_mult (default: the method's)")
-    parser.add_argument("--splat-depth-final", type=lambda v: None if v.lower() == "none" else float(v), default="default",
+    parser.add_argument("--splat-depth-final", default=None,
                         help="glob3r-splatfacto's depth_loss_mult_final (the weight at the last step of a log-linear "
                              "decay; 'none' = constant weight; default: the method's)")
     parser.add_argument("--splat-depth-type", choices=["absolute", "relative", "inverse"], default=None,
@@ -259,10 +259,14 @@ def main() -> None:
         from glob3r_ns.configs.splatfacto import Glob3rSplatfactoModelConfig
 
         args.splat_depth_mult = Glob3rSplatfactoModelConfig().depth_loss_mult
-    if args.splat_depth_final == "default":
+    if args.splat_depth_final is None:
         from glob3r_ns.configs.splatfacto import Glob3rSplatfactoModelConfig
 
         args.splat_depth_final = Glob3rSplatfactoModelConfig().depth_loss_mult_final
+    elif args.splat_depth_final.lower() == "none":
+        args.splat_depth_final = None
+    else:
+        args.splat_depth_final = float(args.splat_depth_final)
     if args.splat_depth_type is None:
         from glob3r_ns.configs.splatfacto import Glob3rSplatfactoModelConfig
 
