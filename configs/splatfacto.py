@@ -343,6 +343,9 @@ class Glob3rSplatfactoModelConfig(SplatfactoModelConfig):
     geometry early, colour late); None = the constant ``depth_loss_mult``."""
     depth_loss_decay_steps: int = 30000
     """Steps of the decay (splatfacto trains 30000; set it to ``--max-num-iterations``)."""
+    depth_loss_start_step: int = 0
+    """Steps before this carry no depth loss (e.g. ``warmup_length``: the loss then acts only once
+    densification starts)."""
     depth_loss_type: Literal["absolute", "relative", "inverse"] = "absolute"
     """absolute: |D - D*| in scene units; relative: |D - D*| / D* (unitless); inverse:
     |1/D - 1/D*| in 1 / scene units (the official 3DGS depth regularisation's form, there on
@@ -493,7 +496,7 @@ class Glob3rSplatfactoModel(SplatfactoModel):
         """The depth loss's weight at ``step`` (default: the model's current step)."""
         c = self.config
         return log_linear_weight(self.step if step is None else step, c.depth_loss_mult, c.depth_loss_mult_final,
-                                 c.depth_loss_decay_steps)
+                                 c.depth_loss_decay_steps, c.depth_loss_start_step)
 
     def get_loss_dict(self, outputs, batch, metrics_dict=None) -> dict[str, torch.Tensor]:
         loss_dict = super().get_loss_dict(outputs, batch, metrics_dict)

@@ -329,12 +329,14 @@ def confidence_weighted_depth_loss(
     return (weight * residual).sum() / total
 
 
-def log_linear_weight(step: int, initial: float, final: float | None, steps: int) -> float:
+def log_linear_weight(step: int, initial: float, final: float | None, steps: int, start: int = 0) -> float:
     """Weight at ``step`` of a log-linear (exponential) decay from ``initial`` at step 0 to
     ``final`` at step ``steps``, held at ``final`` after: exp((1 - t) ln(initial) + t ln(final)),
     t = min(step / steps, 1) (the schedule of the official 3DGS depth regularisation, there
     1.0 -> 0.01 over training). ``final`` None: the constant ``initial``; an ``initial`` of 0
-    gives 0 (term off)."""
+    gives 0 (term off). Before step ``start`` the weight is 0 (the decay still counts from 0)."""
+    if step < start:
+        return 0.0
     if final is None or initial == 0.0:
         return float(initial)
     if initial < 0 or final <= 0 or steps <= 0:

@@ -169,6 +169,11 @@ def test_log_linear_weight_decays_geometrically():
     # no final weight: constant; initial 0: off
     assert log_linear_weight(250, 0.1, None, 300) == 0.1
     assert log_linear_weight(0, 0.0, 0.01, 300) == 0.0
+    # a start step: 0 before it, then the same schedule (the decay counts from step 0)
+    assert log_linear_weight(149, 1.0, 0.01, 300, start=150) == 0.0
+    assert log_linear_weight(150, 1.0, 0.01, 300, start=150) == pytest.approx(0.1, rel=1e-9)
+    assert log_linear_weight(20, 0.1, None, 300, start=50) == 0.0
+    assert log_linear_weight(50, 0.1, None, 300, start=50) == 0.1
     with pytest.raises(ValueError):
         log_linear_weight(10, 1.0, 0.0, 300)
 
