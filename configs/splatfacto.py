@@ -7,7 +7,11 @@ splatfacto's own config, copied at registration):
   depth D (gsplat render mode "RGB+ED") and the exported depth D*, weighted by the exported
   confidence c (``confidence/``, value / 65535; 1 where a depth map has no confidence map).
   Pixels of zero confidence or without depth contribute nothing. ``depth_loss_type``
-  "relative" divides each residual by D* (unitless). Optional edge-aware smoothness of the
+  "relative" divides each residual by D* (unitless), "inverse" compares 1/D with 1/D* (the
+  official 3DGS depth regularisation's form). The weight is constant by default;
+  ``depth_loss_mult_final`` makes it decay log-linearly to that value over
+  ``depth_loss_decay_steps`` (that regularisation's schedule), ``depth_loss_start_step`` turns it
+  on only from that step (README: what each measured). Optional edge-aware smoothness of the
   normals of the rendered depth (``normal_smoothness_mult``, 0 by default).
 - **Initialisation from the dense points**: ``OUT/dense_pc.ply`` when it exists (the MVS
   output, in the coordinates of ``sparse_pc.ply``) plus the points of ``sparse_pc.ply`` that lie
