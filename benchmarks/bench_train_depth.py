@@ -179,11 +179,12 @@ def _splat_defaults() -> tuple[str, str, str]:
 
 
 def _splat_depth_setting(args) -> str:
-    """The depth loss the runs with a depth loss use, e.g. "inverse, weight 1.0 -> 0.01 (log-linear over 300 steps)"."""
+    """The depth loss of the runs with one, e.g. "inverse, weight 1.0 -> 0.01 (log-linear over 300 steps)"."""
+    start = f", off before step {args.splat_depth_start}" if args.splat_depth_start > 0 else ""
     if args.splat_depth_final is None:
-        return f"{args.splat_depth_type}, weight {args.splat_depth_mult} (constant)"
+        return f"{args.splat_depth_type}, weight {args.splat_depth_mult} (constant){start}"
     return (f"{args.splat_depth_type}, weight {args.splat_depth_mult} -> {args.splat_depth_final} "
-            f"(log-linear over {args.splat_steps} steps)")
+            f"(log-linear over {args.splat_steps} steps){start}")
 
 
 def run_splatfacto(split_json: Path, args, seed: int) -> dict[str, float]:
@@ -200,6 +201,7 @@ def run_splatfacto(split_json: Path, args, seed: int) -> dict[str, float]:
         cfg.pipeline.datamanager.dataparser.downscale_factor = args.splat_downscale
         cfg.pipeline.model.depth_loss_type = args.splat_depth_type
         cfg.pipeline.model.depth_loss_mult_final = args.splat_depth_final if depth else None
+        cfg.pipeline.model.depth_loss_start_step = args.splat_depth_start
         if init is not None:
             cfg.pipeline.datamanager.dataparser.init_points = init
         init = cfg.pipeline.datamanager.dataparser.init_points
@@ -233,6 +235,8 @@ def main() -> None:
                              "decay; 'none' = constant weight; default: the method's)")
     parser.add_argument("--splat-depth-type", choices=["absolute", "relative", "inverse"], default=None,
                         help="glob3r-splatfacto's depth_loss_type (default: the method's)")
+    parser.add_argument("--splat-depth-start", type=int, default=None,
+                        help="glob3r-splatfacto's depth_loss_start_step (no depth loss before it; default: the method's)")
     parser.add_argument("--max-points", type=int, default=3000, help="seed points kept (both sides)")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--units-only", action="store_true",
@@ -271,6 +275,10 @@ def main() -> None:
         from glob3r_ns.configs.splatfacto import Glob3rSplatfactoModelConfig
 
         args.splat_depth_type = Glob3rSplatfactoModelConfig().depth_loss_type
+    if args.splat_depth_start is None:
+        from glob3r_ns.configs.splatfacto import Glob3rSplatfactoModelConfig
+
+        args.splat_depth_start = Glob3rSplatfactoModelConfig().depth_loss_start_step
     rows: dict[str, dict[str, list]] = {}
     with tempfile.TemporaryDirectory(prefix="bench_train_depth_") as tmp:
         for out in args.data:
