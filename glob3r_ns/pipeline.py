@@ -599,7 +599,11 @@ def _run_pipeline(images: ImageSet, config: PipelineConfig, progress, executor: 
     if config.cache_dir is not None:
         cache = WindowCache(Path(config.cache_dir), images, frontend.name, config.frontend)
     descriptors = None
-    if sequential and (not images.ordered or config.loops.enabled) and n > 1:
+    # an ordered sequence needs descriptors only for loops, which join frames more than the loop
+    # gap apart: none exist in a sequence shorter than that (e.g. 17 frames in windows of 20)
+    loop_gap = config.window_size if config.loops.min_gap is None else config.loops.min_gap
+    loops_possible = config.loops.enabled and n - 1 > loop_gap
+    if sequential and (not images.ordered or loops_possible) and n > 1:
         with stages.stage("retrieval"):
             descriptors = None if cache is None else cache.load_descriptors(config.retrieval)
             if descriptors is None:

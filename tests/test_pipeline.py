@@ -60,6 +60,16 @@ def test_synthetic_end_to_end_matches_truth(orbit, tmp_path):
         "bundle adjustment",
         "export",
     }
+    # 14 ordered frames in windows of 20: no two frames are far enough apart for a loop, so no
+    # global descriptors are computed (the frontend extracts the same features itself)
+    assert "retrieval" not in result.timings and result.loops is None
+
+
+def test_retrieval_runs_where_a_sequence_is_longer_than_the_loop_gap(orbit):
+    folder, _ = orbit
+    result = reconstruct(folder / "images", None, PipelineConfig(depth=False, window_size=6))
+    assert "retrieval" in result.timings and result.loops is not None
+    assert result.reconstruction.num_registered == 14
 
 
 def test_fine_observations_sharpen_the_focal(orbit):
