@@ -30,8 +30,10 @@ through the same cost with ``E = K_j(f_j)^T F K_i(f_i)`` (GLOMAP's view-graph ca
 optimises that cost over every camera). Here each camera that its own pairs do not determine gets
 a 1-D search of its focal with the other cameras' focals held at their current values (block
 coordinate descent on the joint cost, each step a global search on the grid, so that a start at
-the prior several times off the truth is no local trap), sweeping until no focal moves; a camera
-is determined when enough of its pairs are informative about its focal, the same test as above.
+the prior several times off the truth is no local trap), sweeping until no focal moves, then one
+joint least-squares step; a camera is determined when two of its pairs fit its focal and doubling
+or halving it raises their cost (the contrast test above), and when only the focals' common scale
+is flat (the degeneracy above) their ratios are kept and none is determined.
 """
 
 from __future__ import annotations
@@ -197,19 +199,16 @@ def estimate_shared_focal(
 
 
 def _cross_cost(
-    f: np.ndarray, on_i: np.ndarray, on_j: np.ndarray, f_other: np.ndarray, F: np.ndarray,
-    size_i: np.ndarray, size_j: np.ndarray,
+    f_i: np.ndarray, f_j: np.ndarray, F: np.ndarray, size_i: np.ndarray, size_j: np.ndarray
 ) -> np.ndarray:
-    """(P,) uncapped cost of pairs F (P, 3, 3) with one camera's focal at f (P,) pixels.
-
-    on_i / on_j (P,) bool: that camera is image i's / image j's of the pair (both for a pair of its
-    own); f_other (P,) the focal of the pair's other camera (unused where both sides are the
-    camera); size_i / size_j (P, 2) the image sizes of both sides (principal points at centres)."""
+    """(P,) uncapped cost of pairs F (P, 3, 3) whose two images have focals f_i, f_j (P,) pixels
+    and sizes size_i, size_j (P, 2) (principal points at the centres): ``_pair_costs`` with a
+    camera on each side."""
     P = F.shape[0]
     Ki = np.zeros((P, 3, 3))
     Kj = np.zeros((P, 3, 3))
-    Ki[:, 0, 0] = Ki[:, 1, 1] = np.where(on_i, f, f_other)
-    Kj[:, 0, 0] = Kj[:, 1, 1] = np.where(on_j, f, f_other)
+    Ki[:, 0, 0] = Ki[:, 1, 1] = f_i
+    Kj[:, 0, 0] = Kj[:, 1, 1] = f_j
     Ki[:, :2, 2], Kj[:, :2, 2] = size_i / 2.0, size_j / 2.0
     Ki[:, 2, 2] = Kj[:, 2, 2] = 1.0
     E = np.einsum("pji,pjk,pkl->pil", Kj, F, Ki)  # K_j^T F K_i
@@ -274,8 +273,7 @@ def calibrate_across_cameras(
         """(len(sel),) cost of pairs ``sel`` with ``cams``' log focals at x, the others as they are."""
         f = focals.copy()
         f[cams] = np.exp(x)
-        ones = np.ones(sel.shape[0], dtype=bool)
-        return _cross_cost(f[cams_i[sel]], ones, ~ones, f[cams_j[sel]], F[sel], sizes[cams_i[sel]], sizes[cams_j[sel]])
+        return _cross_cost(f[cams_i[sel]], f[cams_j[sel]], F[sel], sizes[cams_i[sel]], sizes[cams_j[sel]])
 
     def pairs_of(cams: list[int]) -> np.ndarray:
         return np.flatnonzero(active & (np.isin(cams_i, cams) | np.isin(cams_j, cams)))

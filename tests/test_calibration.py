@@ -8,6 +8,7 @@ import pytest
 
 from glob3r_ns.calibration import calibration_matrix, estimate_shared_focal, focal_cost
 from glob3r_ns.geometry import skew, so3_exp
+from glob3r_ns.synthetic import look_at
 
 W, H = 800, 600
 
@@ -123,17 +124,6 @@ def test_noisy_orbit_falls_back_to_the_prior():
     assert estimate_shared_focal(F_list, None, W, H, prior_factor=1.2) == (pytest.approx(1.2 * max(W, H)), False)
 
 
-def _look_at(centre: np.ndarray, target: np.ndarray, roll: float) -> tuple[np.ndarray, np.ndarray]:
-    """World-to-camera (R, t), OpenCV axes, camera at ``centre`` looking at ``target``."""
-    z = target - centre
-    z /= np.linalg.norm(z)
-    x = np.cross(np.array([0.0, 1.0, 0.0]), z)
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    R = so3_exp(np.array([0.0, 0.0, roll])) @ np.stack([x, y, z])
-    return R, -R @ centre
-
-
 def _collection(rng, focals, sizes, jitter: float, noise_px: float):
     """Pairs (cam_i, cam_j, F, inliers) of a photo collection: one camera per image, cameras on a
     ring of radius 6 looking at points near the origin (targets jittered by ``jitter``)."""
@@ -142,8 +132,8 @@ def _collection(rng, focals, sizes, jitter: float, noise_px: float):
     poses = []
     for k in range(n):
         a = 2 * np.pi * k / n + rng.normal(0, 0.1)
-        centre = np.array([6 * np.sin(a), rng.normal(0, 0.5), -6 * np.cos(a)])
-        poses.append(_look_at(centre, rng.normal(0, jitter, 3) * (jitter > 0), rng.normal(0, 0.1)))
+        centre = np.array([6 * np.sin(a), -6 * np.cos(a), rng.normal(0, 0.5)])  # world z up
+        poses.append(look_at(centre, rng.normal(0, jitter, 3) * (jitter > 0), rng.normal(0, 0.1)))
     Ks = [calibration_matrix(f, w, h) for f, (w, h) in zip(focals, sizes, strict=True)]
     out = []
     for i in range(n):
