@@ -289,11 +289,10 @@ def confidence_weighted_depth_loss(
     target: Tensor,
     confidence: Tensor,
     min_confidence: float = 0.0,
-    relative: bool = False,
-    kind: DepthLossType | None = None,
+    kind: DepthLossType = "absolute",
 ) -> Tensor:
     """sum(c * r) / sum(c) over pixels with target > 0 and c > min_confidence, the residual r by
-    ``kind`` (None: "relative" if ``relative`` else "absolute"):
+    ``kind``:
 
     - "absolute": r = |depth - target| (scene units);
     - "relative": r = |depth - target| / target (unitless: the same for any scale of the scene,
@@ -311,7 +310,6 @@ def confidence_weighted_depth_loss(
             f"depth {tuple(depth.shape)}, target {tuple(target.shape)} and confidence "
             f"{tuple(confidence.shape)} must have one shape"
         )
-    kind = kind or ("relative" if relative else "absolute")
     if kind not in ("absolute", "relative", "inverse"):
         raise ValueError(f"Unknown depth loss kind {kind!r}: use absolute, relative or inverse")
     weight = confidence * ((target > 0) & (confidence > min_confidence))

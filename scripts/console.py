@@ -70,7 +70,7 @@ def camera_summary(result) -> str:
     else:
         source = "self-calibrated from the image pairs"
     span = f"{focals[0]:.1f} px" if len(focals) == 1 else f"{min(focals):.1f}-{max(focals):.1f} px"
-    k1 = rec.cameras.params[used, 4] if rec.cameras.params.shape[1] > 4 else np.zeros(len(focals))
+    k1 = rec.cameras.params[used, 4]  # (C, 8) OpenCV layout: k1 is 0 for a model without it
     return (
         f"{len(focals)} camera{'s' if len(focals) > 1 else ''} ({rec.cameras.model.value}): focal {span}"
         f" (original resolution; start: {source}), k1 {np.min(k1):+.3f}"

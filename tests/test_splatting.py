@@ -120,7 +120,7 @@ def test_relative_depth_loss_does_not_depend_on_the_scene_scale():
     conf = torch.rand(6, 7, 1)
     conf[0] = 0.0
     target[1, 1] = 0.0  # no depth: ignored (no division by zero)
-    rel = confidence_weighted_depth_loss(depth, target, conf, relative=True)
+    rel = confidence_weighted_depth_loss(depth, target, conf, kind="relative")
     ok = (target > 0) & (conf > 0)
     w = conf * ok
     expected = (w * (depth - target).abs() / torch.where(ok, target, torch.ones_like(target))).sum() / w.sum()
@@ -128,7 +128,7 @@ def test_relative_depth_loss_does_not_depend_on_the_scene_scale():
     # scaling the scene by 7 scales the absolute loss by 7 and leaves the relative one unchanged
     absolute = confidence_weighted_depth_loss(depth, target, conf)
     assert confidence_weighted_depth_loss(7 * depth, 7 * target, conf).item() == pytest.approx(7 * absolute.item(), rel=1e-5)
-    assert confidence_weighted_depth_loss(7 * depth, 7 * target, conf, relative=True).item() == pytest.approx(rel.item(), rel=1e-5)
+    assert confidence_weighted_depth_loss(7 * depth, 7 * target, conf, kind="relative").item() == pytest.approx(rel.item(), rel=1e-5)
 
 
 def test_inverse_depth_loss_against_hand_computed_values():

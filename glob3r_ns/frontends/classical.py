@@ -781,11 +781,12 @@ class ClassicalFrontend:
         alt = None if fit is None else two_view.recover_pose(fit[0], xi, xj)
         if alt is None:
             return pose
-        n_alt = int(two_view.pose_support(alt[0], alt[1], xi, xj, support_thr).sum())
+        keep = two_view.pose_support(alt[0], alt[1], xi, xj, support_thr)
+        n_alt = int(keep.sum())
         n_pose = -1 if pose is None else int(two_view.pose_support(pose[0], pose[1], xi, xj, support_thr).sum())
         if n_alt <= n_pose + max(2, int(0.05 * n_pose)):  # clearly better, as a homography must be
             return pose
-        return alt[0], alt[1], two_view.pose_support(alt[0], alt[1], xi, xj, support_thr)
+        return alt[0], alt[1], keep
 
     @staticmethod
     def _swap(m: PairMatches) -> PairMatches:
