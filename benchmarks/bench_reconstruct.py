@@ -104,11 +104,12 @@ def _worker(method: str, image_dir: Path) -> dict:
     }
 
 
-def _run(method: str, image_dir: Path, timeout: float | None) -> dict:
-    """One method in a fresh process; {"error": ...} when it fails or times out."""
+def run_worker(script: str, method: str, image_dir: Path, timeout: float | None) -> dict:
+    """``script --worker method --image-dir image_dir`` in a fresh process: the JSON its worker
+    prints last, or {"error": ...} when it fails or times out (also used by bench_unposed.py)."""
     try:
         out = subprocess.run(
-            [sys.executable, __file__, "--worker", method, "--image-dir", str(image_dir)],
+            [sys.executable, script, "--worker", method, "--image-dir", str(image_dir)],
             capture_output=True,
             text=True,
             check=False,
@@ -120,6 +121,16 @@ def _run(method: str, image_dir: Path, timeout: float | None) -> dict:
         tail = out.stderr.strip().splitlines()[-1:] or ["(no message)"]
         return {"error": f"exit {out.returncode}: {tail[0][:200]}", "stderr": out.stderr[-3000:]}
     return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def check_sets(available: dict[str, Path], requested: list[str], kind: str) -> None:
+    """Exit with a message naming the folder when there is no set of this ``kind`` ("posed",
+    "unposed") or a requested one is not among them."""
+    if not available:
+        sys.exit(f"no {kind} set under {DATA}: this benchmark needs ../shared/data beside the repository")
+    unknown = [s for s in requested if s not in available]
+    if unknown:
+        sys.exit(f"unknown set(s) {unknown}; {kind} sets under {DATA}: {', '.join(available)}")
 
 
 def main() -> None:
@@ -137,11 +148,7 @@ def main() -> None:
     if args.worker:
         print(json.dumps(_worker(args.worker, args.image_dir)))
         return
-    if not sets:
-        sys.exit(f"no posed set under {DATA}: this benchmark needs ../shared/data beside the repository")
-    unknown = [s for s in args.sets if s not in sets]
-    if unknown:
-        sys.exit(f"unknown set(s) {unknown}; posed sets under {DATA}: {', '.join(sets)}")
+    check_sets(sets, args.sets, "posed")
 
     from glob3r_ns.evaluation.ground_truth import load_ground_truth
     from glob3r_ns.evaluation.metrics import pose_metrics
@@ -158,7 +165,7 @@ def main() -> None:
         image_dir = sets[key]
         gt = load_ground_truth(DATA / key / "transforms.json")
         for method in args.methods:
-            r = _run(method, image_dir, args.timeout)
+            r = run_worker(__file__, method, image_dir, args.timeout)
             if "error" in r:
                 rows.append({"set": key, "method": method, "error": r["error"], "auc30": 0.0})
                 print(f"{key:<26}{method:<16}FAILED: {r['error']}", flush=True)

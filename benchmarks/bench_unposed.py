@@ -21,13 +21,14 @@ from __future__ import annotations
 
 import argparse
 import json
-import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 METHODS = ("ours", "colmap", "glomap")
@@ -85,20 +86,6 @@ def _worker(method: str, image_dir: Path) -> dict:
     }
 
 
-def _run(method: str, image_dir: Path, timeout: float) -> dict:
-    try:
-        out = subprocess.run(
-            [sys.executable, __file__, "--worker", method, "--image-dir", str(image_dir)],
-            capture_output=True, text=True, check=False, timeout=timeout,
-        )
-    except subprocess.TimeoutExpired:
-        return {"error": f"timed out after {timeout:.0f} s"}
-    if out.returncode != 0:
-        tail = out.stderr.strip().splitlines()[-1:] or ["(no message)"]
-        return {"error": f"exit {out.returncode}: {tail[0][:200]}"}
-    return json.loads(out.stdout.strip().splitlines()[-1])
-
-
 def agreement(a: dict, b: dict) -> dict[str, float]:
     """image name -> median over the images both register of the angle (deg) between a's and
     b's relative rotation to it; only images registered by both."""
@@ -120,6 +107,8 @@ def agreement(a: dict, b: dict) -> dict[str, float]:
 
 
 def main() -> None:
+    from bench_reconstruct import check_sets, run_worker  # the sibling benchmark's runner
+
     sets = discover_unposed()
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--sets", nargs="+", default=list(sets), help=f"default: every unposed set ({', '.join(sets)})")
@@ -131,14 +120,10 @@ def main() -> None:
     if args.worker:
         print(json.dumps(_worker(args.worker, args.image_dir)))
         return
-    if not sets:
-        sys.exit(f"no unposed set under {DATA}: this benchmark needs ../shared/data beside the repository")
-    unknown = [s for s in args.sets if s not in sets]
-    if unknown:
-        sys.exit(f"unknown set(s) {unknown}; unposed sets under {DATA}: {', '.join(sets)}")
+    check_sets(sets, args.sets, "unposed")
     methods = ["colmap", "ours"] + (["glomap"] if args.check_reference else [])
     for key in args.sets:
-        runs = {m: _run(m, sets[key], args.timeout) for m in methods}
+        runs = {m: run_worker(__file__, m, sets[key], args.timeout) for m in methods}
         ref = runs["colmap"]
         if "error" in ref:
             print(f"{key}: COLMAP failed ({ref['error']}): no reference")

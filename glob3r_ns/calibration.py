@@ -281,6 +281,17 @@ def calibrate_across_cameras(
     def mean_capped(x: np.ndarray, cams: list[int], sel: np.ndarray) -> float:
         return float((w[sel] * np.minimum(cost(x, cams, sel), cap)).sum() / max(float(w[sel].sum()), 1e-300))
 
+    def grid_costs(c: int, sel: np.ndarray, log_f: np.ndarray) -> np.ndarray:
+        """(G,) ``mean_capped`` of pairs ``sel`` with camera c's log focal at each of ``log_f``,
+        in one batch of G x len(sel) pairs."""
+        G, P = log_f.shape[0], sel.shape[0]
+        f = np.broadcast_to(np.exp(log_f)[:, None], (G, P))
+        f_i = np.where(cams_i[sel] == c, f, focals[cams_i[sel]]).ravel()
+        f_j = np.where(cams_j[sel] == c, f, focals[cams_j[sel]]).ravel()
+        tile = np.tile(sel, G)
+        r = _cross_cost(f_i, f_j, F[tile], sizes[cams_i[tile]], sizes[cams_j[tile]]).reshape(G, P)
+        return (w[sel] * np.minimum(r, cap)).sum(1) / max(float(w[sel].sum()), 1e-300)
+
     def descend(cams: list[int]) -> None:
         """Block coordinate descent of the capped joint cost, a global 1-D grid search per camera."""
         for _ in range(max_sweeps):
@@ -288,7 +299,7 @@ def calibrate_across_cameras(
             for c in cams:
                 sel = pairs_of([c])
                 log_f = _log_grid(int(sizes[c, 0]), int(sizes[c, 1]), min_factor, max_factor, grid)
-                costs = np.array([mean_capped(np.array([v]), [c], sel) for v in log_f])
+                costs = grid_costs(c, sel, log_f)
                 g = int(np.argmin(costs))
                 lo, hi = log_f[max(g - 1, 0)], log_f[min(g + 1, grid - 1)]
                 res = minimize_scalar(
