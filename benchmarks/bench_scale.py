@@ -10,7 +10,8 @@ options but dense depth off (poses are measured here; COLMAP computes no depth e
 fresh subprocess, so that time and peak RSS are per run. Reported: registered,
 AUC@30, the first-to-last-frame error (relative rotation and translation direction between
 frame 0 and frame N-1, in degrees: a seam shows here), seconds per frame, peak RSS, loops
-(windows / verified loop pairs / kept), and the growth ratio of the time per frame against
+(windows / verified loop pairs / kept), the frames the global stages solved (``global``: all, or
+``PipelineConfig.max_global_images`` of a longer sequence), and the growth ratio of the time per frame against
 the shortest run. ``--resume-frames N`` kills a run of the N-frame orbit (SIGKILL once half of its windows are
 cached), resumes it, and prints the largest pose difference against an uninterrupted run and
 the resumed run's frontend time against the uninterrupted run's share of the windows left.
@@ -53,7 +54,7 @@ def _worker(
 
     torch.set_num_threads(2)
     t0 = time.perf_counter()
-    loops = None
+    loops = global_frames = None
     if method == "ours":
         from glob3r_ns.loops import LoopConfig
         from glob3r_ns.pipeline import PipelineConfig, reconstruct
@@ -67,6 +68,7 @@ def _worker(
         focal = (rec.cameras.params[rec.camera_of_image, 0] / res.images.scales).tolist()
         if res.loops is not None:
             loops = [res.loops.num_windows, len(res.loops.verified), len(res.loops.kept)]
+        global_frames = res.global_frames
     else:
         from glob3r_ns.evaluation.colmap_baseline import run_colmap
 
@@ -84,6 +86,7 @@ def _worker(
         "stages": stages,
         "peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
         "loops": loops,
+        "global_frames": global_frames,
     }
 
 
@@ -124,6 +127,7 @@ def _score(r: dict, gt_path: Path) -> dict:
         "seconds": r["seconds"],
         "peak_mb": r["peak_mb"],
         "loops": r["loops"],
+        "global_frames": r.get("global_frames"),
         "stages": r["stages"],
     }
 
@@ -192,7 +196,7 @@ def main() -> None:
     w, h = args.size
     header = (
         f"{'run':<22}{'reg':>9}{'AUC@30':>8}{'AUC@5':>7}{'1st-last R/t deg':>18}"
-        f"{'focal%':>8}{'s/frame':>9}{'MB':>7}  loops (windows/verified/kept)"
+        f"{'focal%':>8}{'s/frame':>9}{'MB':>7}{'global':>8}  loops (windows/verified/kept)"
     )
     print(header)
     print("-" * len(header))
@@ -203,7 +207,7 @@ def main() -> None:
         fl = f"{row['first_last_rot_deg']:.2f}/{row['first_last_trans_deg']:.2f}"
         print(
             f"{name:<22}{row['registered']:>9}{row['auc30']:>8.3f}{row['auc5']:>7.3f}{fl:>18}"
-            f"{100 * row['focal_error']:>8.2f}{row['sec_per_frame']:>9.2f}{row['peak_mb']:>7.0f}  {row['loops'] or '-'}",
+            f"{100 * row['focal_error']:>8.2f}{row['sec_per_frame']:>9.2f}{row['peak_mb']:>7.0f}{row['global_frames'] or 'all':>8}  {row['loops'] or '-'}",
             flush=True,
         )
 

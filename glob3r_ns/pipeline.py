@@ -16,7 +16,7 @@ import itertools
 import logging
 import resource
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
 from functools import partial
@@ -51,7 +51,7 @@ from glob3r_ns.refinement import (
     triangulate_tracks,
     triangulation_angles_deg,
 )
-from glob3r_ns.reregistration import ReregisterConfig, reregister
+from glob3r_ns.reregistration import ReregisterConfig, register_from_tracks, reregister
 from glob3r_ns.retrieval import (
     RetrievalConfig,
     calibrated_similarity,
@@ -147,6 +147,14 @@ class PipelineConfig:
     max_resident_images: int | None = 256
     """Sets of more images than this keep only the most recently used this many in memory at
     working resolution, the others in a temporary folder (``spill``); None: all in memory."""
+    max_global_images: int | None = 300
+    """Sequences of more frames than this solve the global stages (view graph, rotation averaging,
+    positioning, the intrinsics decision and bundle adjustment) on this many of them: the
+    frontend's keyframes, the frames of kept loop pairs, and frames evenly spread along the
+    sequence to fill up. Every other frame is then registered against the refined points from its
+    own track observations (absolute pose, pose-only adjustment, the checks of every image;
+    ``reregistration.register_from_tracks``). The global stages' time and memory are then bounded
+    by this number, not by the sequence's length; None: all frames in the global stages."""
     reregistration: ReregisterConfig = field(default_factory=ReregisterConfig)
     """Images left unregistered after refinement get a second chance by absolute pose against the
     final tracks, checked like every image (``reregistration``)."""
@@ -185,6 +193,10 @@ class PipelineResult:
     """What the run decided or saw that a user should know (also logged): images unregistered
     after refinement and why, intrinsics held because the capture does not determine them, signs
     of a wrong model (``diagnostics``)."""
+    global_frames: int | None = None
+    """How many frames the global stages solved where a long sequence solved them on a subset
+    (``PipelineConfig.max_global_images``; the others were registered from their tracks); None:
+    all frames."""
     diagnostics: dict[str, float] = field(default_factory=dict)
     """Signs of a bad model: ``rotation_outlier_fraction`` (view-graph edges that rotation
     averaging rejects), ``observation_outlier_fraction`` (track observations that global
@@ -376,16 +388,35 @@ def _predict_windows(frontend, images: ImageSet, windows, cache: WindowCache | N
         yield pred
 
 
-def _local_descriptors(frontend, images: ImageSet) -> list[np.ndarray]:
+def _local_descriptors(frontend, images: ImageSet) -> Sequence[np.ndarray]:
     """(K_i, 128) RootSIFT of every image for retrieval: the classical frontend's own features
     (computed once, reused by its windows), else a small extraction of our own."""
     feats = getattr(frontend, "features", None)
     if callable(feats):
         prefetch = getattr(frontend, "prefetch_features", None)
-        if callable(prefetch):
-            prefetch(images, range(len(images)))
-        return [feats(images, i).desc.cpu().numpy() for i in range(len(images))]
+        if callable(prefetch):  # in batches, so that a long sequence's features spill as they come
+            batch = getattr(frontend.config, "max_resident_features", None) or len(images)
+            for start in range(0, len(images), batch):
+                prefetch(images, range(start, min(start + batch, len(images))))
+        return _Descriptors(lambda i: feats(images, i).desc.cpu().numpy(), len(images))
     return [rootsift_features(img) for img in images.images]
+
+
+class _Descriptors(Sequence):
+    """Each image's local descriptors, read from the frontend when asked for (not all held)."""
+
+    def __init__(self, get: Callable[[int], np.ndarray], n: int) -> None:
+        self._get, self._n = get, n
+
+    def __len__(self) -> int:
+        return self._n
+
+    def __getitem__(self, i):
+        if isinstance(i, slice):
+            return [self._get(k) for k in range(*i.indices(self._n))]
+        if not -self._n <= i < self._n:
+            raise IndexError(i)
+        return self._get(i % self._n)
 
 
 def _focal_from_pairs(
@@ -463,6 +494,52 @@ def _unregister_unsupported(ref: RefineResult, images: ImageSet, config: Pipelin
         ),
         lost,
     )
+
+
+def _global_frames(
+    n: int, keyframes: tuple[int, ...], loops: LoopReport | None, plan: WindowPlan, max_images: int | None
+) -> np.ndarray | None:
+    """(n,) bool: the frames of the global stages (``PipelineConfig.max_global_images``), or None
+    for all of them: the frontend's keyframes; then the frames of kept loop pairs, those in the
+    most pairs first; then frames evenly spread along the plan's order; at most ``max_images``
+    (more only where the keyframes alone are more)."""
+    if max_images is None or n <= max_images or plan.mode != "sequential":
+        return None
+    chosen = np.zeros(n, dtype=bool)
+    chosen[list(keyframes)] = True
+    if loops is not None and loops.kept:
+        count = np.bincount(np.asarray(loops.kept, dtype=np.int64).ravel(), minlength=n)
+        count[chosen] = 0
+        ranked = np.argsort(-count, kind="stable")[: int((count > 0).sum())]
+        chosen[ranked[: max(0, max_images - int(chosen.sum()))]] = True
+    order = np.argsort(plan_order(plan, n), kind="stable")
+    rest = order[~chosen[order]]
+    fill = max_images - int(chosen.sum())
+    if fill > 0 and rest.size:
+        chosen[rest[np.unique(np.linspace(0, rest.size - 1, min(fill, rest.size)).round().astype(int))]] = True
+    return chosen
+
+
+def _observation_keys(tracks: Tracks) -> np.ndarray:
+    """(O,) one opaque key per observation: its image and its exact pixel."""
+    rows = np.ascontiguousarray(np.c_[tracks.image_ids.astype(np.float64), tracks.uv.astype(np.float64)])
+    return rows.view(np.dtype((np.void, rows.itemsize * 3))).ravel()
+
+
+def _refined_point_of(ref: RefineResult, sub: Tracks, sub_points: np.ndarray, num_points: int) -> np.ndarray:
+    """(num_points,) the point of ``ref`` that each frontend track became, -1 where none.
+
+    sub: the tracks the global stages started from, ``sub_points`` (P_sub,) the frontend track of
+    each of its points. The refinement keeps observations exactly as the frontend gave them (image
+    and pixel), so a refined point is the track whose observations it holds."""
+    keys = _observation_keys(sub)
+    order = np.argsort(keys, kind="stable")
+    found = _observation_keys(ref.tracks)
+    at = np.minimum(np.searchsorted(keys[order], found), len(order) - 1)
+    same = keys[order][at] == found
+    point_of = np.full(num_points, -1, dtype=np.int64)
+    point_of[sub_points[sub.point_ids[order[at[same]]]]] = ref.tracks.point_ids[same]
+    return point_of
 
 
 def _partner_ranking(u: int, position: np.ndarray, sim: np.ndarray | None) -> list[int]:
@@ -666,6 +743,14 @@ def _run_pipeline(images: ImageSet, config: PipelineConfig, progress, executor: 
             f"no image pair of {images.root} could be matched and verified: the images may not "
             "overlap, or be too textureless; try more overlapping images or a larger --max-image-size"
         )
+    # long sequences: the global stages on a bounded subset of the frames, the rest registered
+    # against their result (``max_global_images``); ``tracks`` and ``matches`` are the subset's
+    all_tracks, all_matches = tracks, matches
+    in_global = _global_frames(n, keyframes, loop_report, plan, config.max_global_images)
+    if in_global is not None:
+        tracks, global_points = all_tracks.subset_with_index(in_global[all_tracks.image_ids])
+        matches = [m for m in all_matches if in_global[m.i] and in_global[m.j]]
+        logger.info("global stages on %d of %d frames (max_global_images)", int(in_global.sum()), n)
     with stages.stage("view graph"):
         graph = build_view_graph(matches, tracks, n)
         init = initial_rotations(graph)
@@ -747,9 +832,26 @@ def _run_pipeline(images: ImageSet, config: PipelineConfig, progress, executor: 
                 ref = _with_fine_tracks(ref, frontend, images, ref_config, ba_pp, pp, config)
         ref, lost = _unregister_unsupported(ref, images, config)
         warnings += [f"{images.names[i]} unregistered after refinement: {why}" for i, why in lost.items()]
+    if in_global is not None:
+        rest = [u for u in range(n) if not in_global[u]]
+        with stages.stage("frame registration", total=len(rest)) as advance:
+            point_of = _refined_point_of(ref, tracks, global_points, all_tracks.num_points)
+            threshold = config.refinement.max_error_px[-1] if config.refinement.max_error_px else 2.0
+            ref, _, failed = register_from_tracks(
+                ref,
+                images.camera_of_image,
+                rest,
+                all_tracks,
+                point_of,
+                threshold,
+                config.reregistration,
+                config.intrinsics_selection,
+                advance,
+            )
+        warnings += [f"{images.names[i]} not registered from its tracks: {why}" for i, why in failed.items()]
     if config.reregistration.enabled and not np.all(ref.poses.registered):
         with stages.stage("re-registration"):
-            ref, found, failed = _reregister(ref, images, frontend, matches, plan, descriptors, config)
+            ref, found, failed = _reregister(ref, images, frontend, all_matches, plan, descriptors, config)
         warnings += [f"{images.names[i]} re-registered by absolute pose: {why}" for i, why in found.items()]
         warnings += [f"{images.names[i]} not registered: {why}" for i, why in failed.items()]
     for w in warnings:
@@ -787,7 +889,7 @@ def _run_pipeline(images: ImageSet, config: PipelineConfig, progress, executor: 
     # a pair agrees with the model when its correspondences are within the error the
     # refinement's last round accepts
     agree_px = config.refinement.max_error_px[-1] if config.refinement.max_error_px else 2.0
-    groups = agreeing_groups(matches, recon.poses, recon.cameras, images.camera_of_image, agree_px)
+    groups = agreeing_groups(all_matches, recon.poses, recon.cameras, images.camera_of_image, agree_px)
     diagnostics, model_warnings = _model_checks(
         rot.outlier, pos.inlier_observations, [g.shape[0] for g in groups]
     )
@@ -800,6 +902,7 @@ def _run_pipeline(images: ImageSet, config: PipelineConfig, progress, executor: 
         dropped,
         loops=loop_report,
         warnings=warnings + list(model_warnings),
+        global_frames=None if in_global is None else int(in_global.sum()),
         diagnostics=diagnostics,
     )
 

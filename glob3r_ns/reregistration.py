@@ -45,7 +45,7 @@ from glob3r_ns.intrinsics import IntrinsicsConfig, image_problems
 from glob3r_ns.refinement import RefineResult
 from glob3r_ns.types import Poses, Tracks
 
-__all__ = ["Correspondences", "ReregisterConfig", "reregister"]
+__all__ = ["Correspondences", "ReregisterConfig", "register_from_tracks", "reregister"]
 
 logger = logging.getLogger(__name__)
 
@@ -181,6 +181,103 @@ def _matches_2d3d(
     return pairs, verified
 
 
+@dataclass
+class _Model:
+    """The state registrations add to: poses, the observations added so far (one block per
+    accepted image, concatenated once at the end) and their reprojection errors."""
+
+    R: np.ndarray
+    t: np.ndarray
+    registered: np.ndarray
+    added: list[Tracks]
+    errors: list[np.ndarray]
+
+    @classmethod
+    def of(cls, ref: RefineResult) -> _Model:
+        return cls(np.array(ref.poses.R), np.array(ref.poses.t), np.array(ref.poses.registered, bool), [], [])
+
+    def result(self, ref: RefineResult) -> RefineResult:
+        if not self.added:
+            return ref
+        t = ref.tracks
+        blocks = [t, *self.added]
+        tracks = Tracks(
+            np.concatenate([b.image_ids for b in blocks]),
+            np.concatenate([b.point_ids for b in blocks]),
+            np.concatenate([b.uv for b in blocks]),
+            np.concatenate([b.confidence for b in blocks]),
+            t.num_points,
+        )
+        poses = Poses(self.R, self.t, self.registered)
+        errors = np.concatenate([ref.reprojection_error, *self.errors])
+        return replace(ref, poses=poses, tracks=tracks, reprojection_error=errors)
+
+
+def _register_one(
+    u: int,
+    uv: np.ndarray,
+    pid: np.ndarray,
+    conf: np.ndarray,
+    ref: RefineResult,
+    camera_of_image: np.ndarray,
+    model: _Model,
+    threshold_px: float,
+    config: ReregisterConfig,
+    checks: IntrinsicsConfig,
+) -> tuple[bool, str]:
+    """Register image ``u`` from its 2D-3D matches (M,) pixels ``uv`` (M, 2) of points ``pid`` of
+    ``ref.points``, confidences ``conf``: absolute pose by RANSAC, pose-only adjustment, the
+    inlier-ratio test and ``image_problems``. On success ``model`` holds the pose and the inlier
+    observations (each pixel and each point at most once). Returns (accepted, description)."""
+    cam = int(camera_of_image[u])
+    params = ref.cameras.params[cam]
+    X = ref.points[pid]
+    pose = _absolute_pose(X, uv, params, threshold_px, config)
+    if pose is None:
+        return False, f"no absolute pose from {len(pid)} 2D-3D matches"
+    R, t = pose
+    for _ in range(2):  # adjust on the inliers, then again on those of the adjusted pose
+        inl = _errors(R, t, params, X, uv) <= threshold_px
+        if inl.sum() < 6:
+            break
+        R, t = _refine_pose(R, t, ref.cameras.params, ref.cameras, cam, X[inl], uv[inl], conf[inl])
+    e = _errors(R, t, params, X, uv)
+    # each pixel and each point at most once: the match with the smallest error
+    keep = np.zeros(len(pid), bool)
+    used_px: set[tuple[float, float]] = set()
+    used_pt: set[int] = set()
+    px = [tuple(a) for a in uv.tolist()]
+    for k in np.argsort(e, kind="stable"):
+        if not e[k] <= threshold_px:
+            break
+        if px[k] in used_px or int(pid[k]) in used_pt:
+            continue
+        used_px.add(px[k])
+        used_pt.add(int(pid[k]))
+        keep[k] = True
+    num_px = len(set(px))
+    n = int(keep.sum())
+    if n < config.min_inlier_ratio * num_px:
+        return False, f"{n} of {num_px} 2D-3D matches inliers (< {config.min_inlier_ratio:g})"
+    # the checks of every image after refinement, on the image's own inlier observations
+    sel = np.flatnonzero(keep)
+    mine = Tracks(np.full(n, u, np.int64), pid[sel], uv[sel], conf[sel], ref.tracks.num_points)
+    R_try, t_try = model.R.copy(), model.t.copy()
+    R_try[u], t_try[u] = R, t
+    only_u = np.zeros_like(model.registered)
+    only_u[u] = True
+    problems = image_problems(
+        Poses(R_try, t_try, only_u), ref.cameras, camera_of_image, ref.points, mine, np.ones(n, bool), checks
+    )
+    if u in problems:
+        return False, problems[u]
+    model.R[u], model.t[u] = R, t
+    model.registered[u] = True
+    model.added.append(mine)
+    model.errors.append(e[sel])
+    return True, f"{n} of {num_px} 2D-3D matches inliers"
+
+
 def reregister(
     ref: RefineResult,
     camera_of_image: np.ndarray,
@@ -200,21 +297,19 @@ def reregister(
     """
     config = ReregisterConfig() if config is None else config
     checks = IntrinsicsConfig() if checks is None else checks
-    registered = np.array(ref.poses.registered, bool)
-    R_all, t_all = np.array(ref.poses.R), np.array(ref.poses.t)
-    tracks = ref.tracks
-    errors = ref.reprojection_error
-    params_all = ref.cameras.params
+    model = _Model.of(ref)
     accepted: dict[int, str] = {}
     rejected: dict[int, str] = {}
     lookups: dict[int, dict[tuple[float, float], int]] = {}
     for u, ranked in candidates.items():
         u = int(u)
-        if registered[u]:
+        if model.registered[u]:
             continue
-        cam = int(camera_of_image[u])
-        params = params_all[cam]
-        pairs, verified = _matches_2d3d(u, ranked, registered, tracks, correspondences, lookups, config)
+        # partners see the observations of the images accepted so far
+        current = model.result(ref)
+        pairs, verified = _matches_2d3d(
+            u, ranked, model.registered, current.tracks, correspondences, lookups, config
+        )
         if len(pairs) < checks.min_observations:
             rejected[u] = (
                 f"{len(pairs)} 2D-3D matches from {len(verified)} verified pairs "
@@ -225,75 +320,60 @@ def reregister(
         uv = np.array([k[0] for k in keys], np.float64)
         pid = np.array([k[1] for k in keys], np.int64)
         conf = np.array([pairs[k] for k in keys], np.float64)
-        X = ref.points[pid]
-        pose = _absolute_pose(X, uv, params, threshold_px, config)
-        if pose is None:
-            rejected[u] = f"no absolute pose from {len(keys)} 2D-3D matches"
-            continue
-        R, t = pose
-        for _ in range(2):  # adjust on the inliers, then again on those of the adjusted pose
-            inl = _errors(R, t, params, X, uv) <= threshold_px
-            if inl.sum() < 6:
-                break
-            R, t = _refine_pose(R, t, params_all, ref.cameras, cam, X[inl], uv[inl], conf[inl])
-        e = _errors(R, t, params, X, uv)
-        # each pixel and each point at most once: the match with the smallest error
-        order = np.argsort(e, kind="stable")
-        keep = np.zeros(len(keys), bool)
-        used_px: set[tuple[float, float]] = set()
-        used_pt: set[int] = set()
-        for k in order:
-            if not e[k] <= threshold_px:
-                break
-            if keys[k][0] in used_px or keys[k][1] in used_pt:
-                continue
-            used_px.add(keys[k][0])
-            used_pt.add(keys[k][1])
-            keep[k] = True
-        num_px = len({k[0] for k in keys})
-        n = int(keep.sum())
-        if n < config.min_inlier_ratio * num_px:
-            rejected[u] = f"{n} of {num_px} 2D-3D matches inliers (< {config.min_inlier_ratio:g})"
-            continue
-        # the checks of every image after refinement, on the image's own inlier observations
-        sel = np.flatnonzero(keep)
-        mine = Tracks(np.full(n, u, np.int64), pid[sel], uv[sel], conf[sel], tracks.num_points)
-        R_try, t_try = R_all.copy(), t_all.copy()
-        R_try[u], t_try[u] = R, t
-        only_u = np.zeros_like(registered)
-        only_u[u] = True
-        problems = image_problems(
-            Poses(R_try, t_try, only_u),
-            ref.cameras,
-            camera_of_image,
-            ref.points,
-            mine,
-            np.ones(n, bool),
-            checks,
-        )
-        if u in problems:
-            rejected[u] = problems[u]
-            continue
-        R_all, t_all = R_try, t_try
-        registered[u] = True
-        tracks = Tracks(
-            np.r_[tracks.image_ids, mine.image_ids],
-            np.r_[tracks.point_ids, mine.point_ids],
-            np.concatenate([tracks.uv, mine.uv]),
-            np.r_[tracks.confidence, mine.confidence],
-            tracks.num_points,
-        )
-        errors = np.r_[errors, e[sel]]
-        lookups.pop(u, None)
-        accepted[u] = (
-            f"{n} of {num_px} 2D-3D matches inliers from {len(verified)} verified pairs, "
-            f"median error {float(np.median(e[sel])):.2f} px"
-        )
+        ok, why = _register_one(u, uv, pid, conf, ref, camera_of_image, model, threshold_px, config, checks)
+        if ok:
+            median = float(np.median(model.errors[-1]))
+            accepted[u] = f"{why} from {len(verified)} verified pairs, median error {median:.2f} px"
+        else:
+            rejected[u] = why
     for u, why in accepted.items():
         logger.info("re-registration: image %d registered (%s)", u, why)
     for u, why in rejected.items():
         logger.info("re-registration: image %d left unregistered (%s)", u, why)
-    if not accepted:
-        return ref, accepted, rejected
-    poses = Poses(R_all, t_all, registered)
-    return replace(ref, poses=poses, tracks=tracks, reprojection_error=errors), accepted, rejected
+    return model.result(ref), accepted, rejected
+
+
+def register_from_tracks(
+    ref: RefineResult,
+    camera_of_image: np.ndarray,
+    frames: Sequence[int],
+    tracks: Tracks,
+    point_of: np.ndarray,
+    threshold_px: float,
+    config: ReregisterConfig | None = None,
+    checks: IntrinsicsConfig | None = None,
+    advance: Callable[[], object] | None = None,
+) -> tuple[RefineResult, dict[int, str], dict[int, str]]:
+    """Register the unregistered ``frames`` against ``ref`` from their own track observations.
+
+    tracks: observations in its own point numbering (e.g. the frontend's tracks of every frame,
+    of which ``ref`` refined a subset); point_of: (tracks.num_points,) index of each of its
+    points in ``ref.points``, -1 where ``ref`` has none. Each frame's observations of points of
+    ``ref`` are its 2D-3D matches; then as ``reregister`` (absolute pose, pose-only adjustment,
+    the same checks). Nothing registered moves. Returns the result and image -> description for
+    the accepted and the rejected frames; ``advance`` is called once per frame.
+    """
+    config = ReregisterConfig() if config is None else config
+    checks = IntrinsicsConfig() if checks is None else checks
+    model = _Model.of(ref)
+    accepted: dict[int, str] = {}
+    rejected: dict[int, str] = {}
+    order = np.argsort(tracks.image_ids, kind="stable")
+    bounds = np.searchsorted(tracks.image_ids[order], np.arange(len(model.registered) + 1))
+    for u in frames:
+        u = int(u)
+        if model.registered[u]:
+            continue
+        obs = order[bounds[u] : bounds[u + 1]]
+        obs = obs[point_of[tracks.point_ids[obs]] >= 0]
+        if obs.shape[0] < checks.min_observations:
+            rejected[u] = f"{obs.shape[0]} observations of refined points (< {checks.min_observations})"
+        else:
+            pid = point_of[tracks.point_ids[obs]]
+            uv, conf = tracks.uv[obs], tracks.confidence[obs]
+            ok, why = _register_one(u, uv, pid, conf, ref, camera_of_image, model, threshold_px, config, checks)
+            (accepted if ok else rejected)[u] = why
+        if advance is not None:
+            advance()
+    logger.info("frame registration: %d registered, %d not", len(accepted), len(rejected))
+    return model.result(ref), accepted, rejected

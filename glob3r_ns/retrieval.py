@@ -104,13 +104,28 @@ def build_vocabulary(
     """(num_words, D) float32 k-means centres of a seeded sample of the local ``descriptors``
     (each (K_i, D)); random distinct descriptors as the start, ``kmeans_iterations`` Lloyd steps. Fewer words
     when the set has fewer distinct descriptors than ``num_words``."""
-    parts = [np.asarray(d, np.float32)[: config.features_per_image] for d in descriptors]
-    allx = np.concatenate([p for p in parts if p.shape[0]], 0) if any(p.shape[0] for p in parts) else None
-    if allx is None:
+    # the sample of the concatenated descriptors, gathered image by image: ``descriptors`` may
+    # load each image's array on demand (a long sequence's features are not all in memory)
+    fpi = config.features_per_image
+    sizes = np.array([min(np.shape(d)[0], fpi) for d in descriptors], dtype=np.int64)
+    total = int(sizes.sum())
+    if total == 0:
         raise ValueError("no local descriptors to build a vocabulary from (no image has features)")
     rng = np.random.default_rng(config.seed)
-    if allx.shape[0] > config.train_descriptors:
-        allx = allx[rng.choice(allx.shape[0], config.train_descriptors, replace=False)]
+    if total > config.train_descriptors:
+        pick = rng.choice(total, config.train_descriptors, replace=False)
+    else:
+        pick = np.arange(total)
+    starts = np.concatenate([[0], np.cumsum(sizes)])
+    order = np.argsort(pick, kind="stable")
+    bounds = np.searchsorted(pick[order], starts)
+    allx = None
+    for i in np.flatnonzero(bounds[1:] > bounds[:-1]):
+        rows = order[bounds[i] : bounds[i + 1]]  # sample positions drawn from image i
+        x = np.asarray(descriptors[int(i)], np.float32)[:fpi]
+        if allx is None:
+            allx = np.empty((pick.shape[0], x.shape[1]), np.float32)
+        allx[rows] = x[pick[rows] - starts[i]]
     k = min(config.num_words, allx.shape[0])
     # seeding: k distinct random descriptors (k-means++ costs k passes over the sample)
     C = allx[rng.choice(allx.shape[0], k, replace=False)].copy()

@@ -76,3 +76,11 @@ def camera_summary(result) -> str:
         f" (original resolution; start: {source}), k1 {np.min(k1):+.3f}"
         + (f" to {np.max(k1):+.3f}" if len(focals) > 1 else "")
     )
+
+
+def global_frames_note(result) -> str:
+    """'; global stages on X of N frames (...)' where a long sequence solved them on a subset."""
+    if getattr(result, "global_frames", None) is None:
+        return ""
+    n = len(result.reconstruction.names)
+    return f"; global stages on {result.global_frames} of {n} frames, the rest registered from their tracks"

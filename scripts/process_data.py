@@ -56,6 +56,7 @@ from glob3r_ns.scripts.cli import (
 from glob3r_ns.scripts.console import (
     CONSOLE,
     camera_summary,
+    global_frames_note,
     make_progress,
     pose_error_table,
     stage_time_table,
@@ -435,6 +436,7 @@ class ProcessGlob3r:
             f"[bold {colour}]Registered {rec.num_registered} of {n} images[/bold {colour}]; "
             f"{export.num_points} points; mean reprojection error {export.mean_reprojection_error:.3f} px "
             f"(full resolution); windows: {result.plan.mode} ({len(result.plan.windows)})"
+            + global_frames_note(result)
         )
         CONSOLE.print(camera_summary(result))
         original = {new: old for old, new in renamed.items()}  # the user's names of the copies

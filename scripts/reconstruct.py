@@ -26,7 +26,13 @@ from glob3r_ns.scripts.cli import (
     reconstruct_entrypoint,
 )
 from glob3r_ns.scripts.console import CONSOLE as console
-from glob3r_ns.scripts.console import camera_summary, make_progress, pose_error_table, stage_time_table
+from glob3r_ns.scripts.console import (
+    camera_summary,
+    global_frames_note,
+    make_progress,
+    pose_error_table,
+    stage_time_table,
+)
 
 from glob3r_ns.image_io import ImageLoadError
 from glob3r_ns.output_dir import OutputDirError, OutputSession, check_output_dir
@@ -231,6 +237,7 @@ def print_summary(result: PipelineResult, total_s: float, min_registered_fractio
         f"mean reprojection error {result.mean_reprojection_error:.3f} px (working resolution); "
         f"windows: {result.plan.mode} ({len(result.plan.windows)})"
         + (f"; loops: {len(result.loops.kept)} loop pairs kept" if result.loops and result.loops.kept else "")
+        + global_frames_note(result)
     )
     console.print(camera_summary(result))
     if result.dropped_images:

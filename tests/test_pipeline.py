@@ -72,6 +72,48 @@ def test_retrieval_runs_where_a_sequence_is_longer_than_the_loop_gap(orbit):
     assert result.reconstruction.num_registered == 14
 
 
+def test_long_sequence_solves_a_subset_and_registers_the_rest_from_its_tracks(orbit):
+    """max_global_images below the frame count: the global stages run on that many frames (the
+    keyframes among them) and every other frame is registered from its own track observations,
+    as accurately as the frames of the global stages (exact synthetic scene)."""
+    folder, _ = orbit
+    config = PipelineConfig(depth=False, window_size=6, max_global_images=8)
+    result = reconstruct(folder / "images", None, config)
+    assert "frame registration" in result.timings and result.global_frames == 8
+    m = _score(result, folder / "transforms.json")
+    assert m.num_registered == 14 and result.dropped_images == [], result.warnings
+    assert m.rra1 == 1.0 and m.auc5 > 0.85, m
+    assert m.focal_error < 0.01, m
+    rec = result.reconstruction
+    # every frame holds its inlier observations of the refined points, with their errors
+    counts = np.bincount(rec.tracks.image_ids, minlength=14)
+    assert counts.min() >= 15, counts
+    assert rec.reprojection_error.shape[0] == rec.tracks.num_observations
+    assert not any("not registered" in w for w in result.warnings), result.warnings
+
+
+def test_global_frames_hold_keyframes_and_loop_frames_and_spread_the_rest():
+    from glob3r_ns.loops import LoopReport
+    from glob3r_ns.pipeline import _global_frames
+    from glob3r_ns.windows import plan_windows
+
+    plan = plan_windows(100, True, "sequential", 20, 10, 80)
+    loops = LoopReport(1, [(3, 90), (5, 91)], [(3, 90)])
+    chosen = _global_frames(100, (0, 37, 64), loops, plan, 30)
+    assert chosen.sum() == 30
+    assert chosen[[0, 37, 64, 3, 90]].all()
+    assert np.diff(np.flatnonzero(chosen)).max() <= 5  # 25 spread over 95: every 4th frame
+    # loop frames beyond the bound: those in the most kept pairs first, never more than the bound
+    many = LoopReport(1, [], [(3, 90), (5, 90), (7, 90), (8, 91)])
+    chosen = _global_frames(100, tuple(range(0, 100, 4)), many, plan, 27)
+    assert chosen.sum() == 27 and chosen[90] and chosen[[1, 3, 5, 7]].sum() == 1
+    assert _global_frames(100, tuple(range(0, 100, 2)), many, plan, 27).sum() == 50  # keyframes all kept
+    assert _global_frames(100, (0,), loops, plan, 100) is None
+    assert _global_frames(100, (0,), loops, plan, None) is None
+    exhaustive = plan_windows(100, False, "exhaustive", 20, 10, 200)
+    assert _global_frames(100, (0,), None, exhaustive, 30) is None
+
+
 def test_fine_observations_sharpen_the_focal(orbit):
     """SIFT on a copy at half the working resolution (as the default 512 px copy of a 1024 px
     image): the fine observations matched at working resolution for the final refinement give a

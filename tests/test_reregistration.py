@@ -10,7 +10,7 @@ import pytest
 from glob3r_ns.geometry import project, rotation_angle_deg
 from glob3r_ns.intrinsics import IntrinsicsConfig
 from glob3r_ns.refinement import RefineResult
-from glob3r_ns.reregistration import ReregisterConfig, reregister
+from glob3r_ns.reregistration import ReregisterConfig, register_from_tracks, reregister
 from glob3r_ns.types import CameraModel, Cameras, Poses, Tracks
 
 W, H, F = 640, 480, 500.0
@@ -182,3 +182,61 @@ def test_pipeline_registers_an_image_whose_window_pairs_were_dropped(tmp_path, m
     off = replace(config, reregistration=ReregisterConfig(enabled=False))
     result = pipeline.reconstruct(tmp_path / "images", None, off)
     assert result.dropped_images == [names[left_out]]
+
+
+def _all_tracks(seen: dict, num_points: int) -> Tracks:
+    """Every image's observations in the scene's own point numbering (a frontend's tracks)."""
+    img = np.concatenate([np.full(seen[i][0].shape[0], i) for i in seen])
+    pts = np.concatenate([seen[i][0] for i in seen])
+    uv = np.concatenate([seen[i][1] for i in seen])
+    return Tracks(img, pts, uv, np.ones(img.shape[0]), num_points)
+
+
+@pytest.mark.parametrize("outliers", [0.0, 0.4])
+def test_frame_registers_from_its_own_tracks(outliers):
+    # a frame left out of the global stages: its own observations of the refined points (a
+    # fraction of them on wrong pixels) give its true pose; nothing else moves
+    u = 5
+    ref, (R, t), seen, kept = _scene(u)
+    tracks = _all_tracks(seen, 600)
+    rng = np.random.default_rng(4)
+    wrong = (tracks.image_ids == u) & (rng.random(tracks.num_observations) < outliers)
+    tracks.uv[wrong] = rng.uniform((0, 0), (W, H), (int(wrong.sum()), 2))
+    point_of = np.full(600, -1, np.int64)
+    point_of[kept] = np.arange(kept.shape[0])
+    calls = []
+    out, accepted, rejected = register_from_tracks(
+        ref, np.zeros(8, np.int64), [u], tracks, point_of, 2.0, advance=lambda: calls.append(1)
+    )
+    assert u in accepted and not rejected and calls == [1]
+    assert rotation_angle_deg(out.poses.R[u] @ R[u].T) < 0.1
+    centre = -R[u].T @ t[u]
+    assert np.linalg.norm(out.poses.centers[u] - centre) < 0.01 * np.linalg.norm(centre)
+    mine = out.tracks.image_ids == u
+    assert mine.sum() >= 0.9 * ((tracks.image_ids == u) & ~wrong & (point_of[tracks.point_ids] >= 0)).sum()
+    # each observation of u names the refined point of its own track
+    own = dict(zip(map(tuple, seen[u][1].tolist()), seen[u][0].tolist(), strict=True))
+    got = [own[tuple(p)] for p in out.tracks.uv[mine].tolist()]
+    np.testing.assert_array_equal(point_of[got], out.tracks.point_ids[mine])
+    assert np.all(out.reprojection_error[mine] <= 2.0)
+    others = ~np.eye(8, dtype=bool)[u]
+    np.testing.assert_array_equal(out.poses.R[others], ref.poses.R[others])
+    np.testing.assert_array_equal(out.points, ref.points)
+
+
+def test_frame_without_enough_refined_points_stays_unregistered():
+    # a frame whose observations are of points the refinement does not hold, or on random
+    # pixels: no pose is written, and why is reported
+    u = 5
+    ref, _, seen, kept = _scene(u)
+    tracks = _all_tracks(seen, 600)
+    point_of = np.full(600, -1, np.int64)
+    point_of[kept] = np.arange(kept.shape[0])
+    none = point_of.copy()
+    none[seen[u][0]] = -1
+    out, accepted, rejected = register_from_tracks(ref, np.zeros(8, np.int64), [u], tracks, none, 2.0)
+    assert not accepted and "observations of refined points" in rejected[u] and out is ref
+    mine = tracks.image_ids == u
+    tracks.uv[mine] = np.random.default_rng(5).uniform((0, 0), (W, H), (int(mine.sum()), 2))
+    out, accepted, rejected = register_from_tracks(ref, np.zeros(8, np.int64), [u], tracks, point_of, 2.0)
+    assert not accepted and u in rejected and not out.poses.registered[u]

@@ -399,8 +399,29 @@ class ClassicalFrontend:
     def _set_features(self, i: int, uv: np.ndarray, desc: np.ndarray) -> None:
         desc = desc if desc.flags.writeable else desc.copy()  # e.g. read from Ray's object store
         self._features.put(i, {"uv": uv, "desc": desc})
-        if self.executor is not None:  # into the executor's store once; pair jobs read it there
+        if self._keeps_handles():  # into the executor's store once; pair jobs read it there
             self._shared_features[i] = self.executor.share((uv, desc))
+
+    def _keeps_handles(self) -> bool:
+        """Whether shared handles are kept: a remote executor's handle refers to its own store
+        (stored once, spilled by it); a local one's would hold the value itself, so it is made
+        when a job needs it and memory stays bounded by ``max_resident_features``."""
+        return self.executor is not None and getattr(self.executor, "kind", "local") != "local"
+
+    def _shared_feature(self, i: int):
+        handle = self._shared_features.get(i)
+        if handle is None:
+            rec = self._features.get(i)
+            handle = self.executor.share((rec["uv"], rec["desc"]))
+        return handle
+
+    def _shared_image(self, images: ImageSet, f: int):
+        handle = self._shared_images.get(f)
+        if handle is None:
+            handle = self.executor.share(images.images[f])
+            if self._keeps_handles():
+                self._shared_images[f] = handle
+        return handle
 
     # ---- matching -------------------------------------------------------------------------
     def _putative(
@@ -544,14 +565,11 @@ class ClassicalFrontend:
         todo = sorted(f for f in {int(f) for f in frames} if f not in self._features)
         if not todo:
             return
-        for f in todo:
-            if f not in self._shared_images:
-                self._shared_images[f] = self.executor.share(images.images[f])
         where = "" if window is None else f" (window {window.index})"
         names = {f: images.names[f] for f in todo}
         out = self.executor.map(
             functools.partial(_features_job, self.config),
-            [(f, self._shared_images[f]) for f in todo],
+            [(f, self._shared_image(images, f)) for f in todo],
             describe=lambda item: f"SIFT features of image {names[item[0]]}{where}",
         )
         for f, (uv, desc) in zip(todo, out, strict=True):
@@ -578,8 +596,8 @@ class ClassicalFrontend:
                 b,
                 int(cams[a]),
                 int(cams[b]),
-                self._shared_features[a],
-                self._shared_features[b],
+                self._shared_feature(a),
+                self._shared_feature(b),
                 screened[(a, b)],
             )
             for a, b in keys
@@ -606,7 +624,7 @@ class ClassicalFrontend:
         names = images.names
         out = self.executor.map(
             functools.partial(_screen_job, self.config),
-            [(a, b, self._shared_features[a], self._shared_features[b]) for a, b in keys],
+            [(a, b, self._shared_feature(a), self._shared_feature(b)) for a, b in keys],
             describe=lambda it: f"screening of the pair {names[it[0]]} / {names[it[1]]}{where}",
         )
         for key, count in zip(keys, out, strict=True):
