@@ -167,7 +167,10 @@ def detect_ordered(names: Sequence[str]) -> OrderGuess:
     Ordered only when every file stem is ``prefix + number + suffix`` with the same prefix,
     suffix and extension for all files, the numbers are distinct, and they are either
     zero-padded to one common width (``frame_00001``, ``000123``, ``00``..``24``) or
-    timestamps with a fractional part (``1341847980.722988``). Unpadded counters such as
+    timestamps with a fractional part (``1341847980.722988``). Names with several numbers
+    around one common text (TUM's ``0038_1305031233.325798``: index and timestamp) are ordered
+    when one of them is such a counter and none decreases from name to name (``_fields_ordered``).
+    Unpadded counters such as
     nerf_synthetic's ``r_0 .. r_99`` or internet photo ids with varying parts are treated as an
     unordered set: such names are as often view ids as frame numbers.
     """
@@ -183,17 +186,55 @@ def detect_ordered(names: Sequence[str]) -> OrderGuess:
         suffixes.add(m["suffix"])
         exts.add(path.suffix.lower())
         nums.append(m["num"])
-    if len(prefixes) > 1 or len(suffixes) > 1 or len(exts) > 1:
+    if len(exts) > 1:
         return OrderGuess(False, "names do not share one prefix/suffix around a frame number")
+    if len(prefixes) > 1 or len(suffixes) > 1:
+        return _fields_ordered(names)
     if len({float(n) for n in nums}) < len(nums):
         return OrderGuess(False, "frame numbers repeat")
     pattern = f"{next(iter(prefixes))}<n>{next(iter(suffixes))}"
+    kind = _counter(nums)
+    if kind is not None:
+        return OrderGuess(True, f"names are {kind} ({pattern})")
+    return OrderGuess(False, f"numbers in {pattern} are not zero-padded frame numbers or timestamps")
+
+
+_FIELD = re.compile(r"\d+(?:\.\d+)?")
+
+
+def _counter(nums: Sequence[str]) -> str | None:
+    """What the numbers ``nums`` (strings, one per name) are when they count frames: distinct and
+    either timestamps with a fractional part or zero-padded to one common width; else None."""
+    if len({float(n) for n in nums}) < len(nums):
+        return None
     if all("." in n for n in nums):
-        return OrderGuess(True, f"names are timestamps ({pattern})")
+        return "timestamps"
     widths = {len(n) for n in nums}
     if "." not in "".join(nums) and len(widths) == 1 and widths.pop() >= 2 and any(n[0] == "0" for n in nums):
-        return OrderGuess(True, f"names are zero-padded frame numbers ({pattern})")
-    return OrderGuess(False, f"numbers in {pattern} are not zero-padded frame numbers or timestamps")
+        return "zero-padded frame numbers"
+    return None
+
+
+def _fields_ordered(names: Sequence[str]) -> OrderGuess:
+    """Names with several numbers around one common text (``0038_1305031233.325798``: a frame
+    index and a timestamp): ordered when one number counts frames (``_counter``) and, in name
+    order, no number ever decreases. Photo ids (``02928139_3448003521``) fail the second test."""
+    skeletons, fields = set(), []
+    for name in names:
+        stem = Path(name).with_suffix("").as_posix()
+        skeletons.add(tuple(_FIELD.split(stem)))
+        fields.append(_FIELD.findall(stem))
+    if len(skeletons) > 1 or not fields[0]:
+        return OrderGuess(False, "names do not share one prefix/suffix around a frame number")
+    columns = list(zip(*fields, strict=True))
+    pattern = "<n>".join(next(iter(skeletons)))
+    if any(np.any(np.diff([float(v) for v in col]) < 0) for col in columns):
+        return OrderGuess(False, f"the numbers in {pattern} do not all increase from name to name")
+    for col in columns:
+        kind = _counter(col)
+        if kind is not None:
+            return OrderGuess(True, f"names hold {kind} ({pattern}), and no number in them decreases")
+    return OrderGuess(False, f"no number in {pattern} is a zero-padded frame number or a timestamp")
 
 
 # --------------------------------------------------------------------------------------------

@@ -165,6 +165,12 @@ def test_natural_sort_and_find_images(tmp_path):
         ([f"r_{i}.png" for i in range(0, 100, 2)], False),  # nerf_synthetic: unordered views
         ([f"img{i}.jpg" for i in range(1, 12)], False),
         (["02928139_3448003521.jpg", "03903474_1471484089.jpg", "10265353_3838484249.jpg"], False),
+        # TUM's associated frames: a zero-padded index and a timestamp, both increasing
+        ([f"{i:04d}_{1305031229.528748 + 0.1 * i:.6f}.jpg" for i in range(12)], True),
+        (["0000_1305031229.528748.jpg", "0001_1305031229.628753.jpg", "0002_1305031229.600000.jpg"], False),
+        (["cam0_0001.png", "cam0_0002.png", "cam1_0001.png"], False),  # two cameras' frames
+        (["scan_a_0001_b.png", "scan_a_0002_b.png"], True),
+        (["IMG_1_2.png", "IMG_2_5.png", "IMG_3_9.png"], False),  # no counter: unpadded numbers
         (["a_001.png", "b_002.png"], False),
         (["0001.png", "0002.jpg"], False),
         (["left.png", "right.png"], False),
