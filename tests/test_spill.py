@@ -68,3 +68,29 @@ def test_frontend_with_spilled_features_predicts_the_same(folder):
         np.testing.assert_array_equal(a.kp_i, b.kp_i)
         np.testing.assert_array_equal(a.uv_j, b.uv_j)
         np.testing.assert_allclose(a.R_ji, b.R_ji, atol=1e-12)
+
+
+def test_local_executor_keeps_features_spilled_and_retrieval_reads_them_per_image(folder):
+    # with the local executor a shared handle is the value itself: none may be kept, or the spill
+    # limit frees nothing (800 frames held ~2.5 GB of features before a window ran)
+    from glob3r_ns.executor import LocalExecutor
+    from glob3r_ns.pipeline import _local_descriptors
+    from glob3r_ns.retrieval import RetrievalConfig, global_descriptors
+
+    images = load_image_set(folder, None, True)
+    window = Window(0, tuple(range(len(images))))
+    ref = ClassicalFrontend(ClassicalFrontendConfig(max_resident_features=None)).predict(images, window)
+    small = ClassicalFrontend(ClassicalFrontendConfig(max_resident_features=2), LocalExecutor())
+    descriptors = _local_descriptors(small, images)
+    assert len(small._features._memory) <= 2 and not small._shared_features and not small._shared_images
+    in_memory = [ClassicalFrontend().features(images, i).desc.numpy() for i in range(len(images))]
+    assert len(descriptors) == len(in_memory)
+    for a, b in zip(descriptors, in_memory, strict=True):
+        np.testing.assert_array_equal(a, b)
+    cfg = RetrievalConfig(train_descriptors=500)
+    np.testing.assert_array_equal(global_descriptors(descriptors, cfg), global_descriptors(in_memory, cfg))
+    got = small.predict(images, window)
+    assert len(small._features._memory) <= 2 and not small._shared_features
+    assert [(m.i, m.j) for m in got.matches] == [(m.i, m.j) for m in ref.matches]
+    for a, b in zip(got.matches, ref.matches, strict=True):
+        np.testing.assert_array_equal(a.uv_j, b.uv_j)
