@@ -849,6 +849,12 @@ def _run_pipeline(images: ImageSet, config: PipelineConfig, progress, executor: 
                 advance,
             )
         warnings += [f"{images.names[i]} not registered from its tracks: {why}" for i, why in failed.items()]
+        if failed and ref.points.shape[0] == 0:
+            warnings.append(
+                f"{len(failed)} frames outside the global stages could not be registered: no 3D point "
+                "survived refinement (a camera that only turns?); --pipeline.max-global-images None "
+                "puts every frame in the global stages"
+            )
     if config.reregistration.enabled and not np.all(ref.poses.registered):
         with stages.stage("re-registration"):
             ref, found, failed = _reregister(ref, images, frontend, all_matches, plan, descriptors, config)
