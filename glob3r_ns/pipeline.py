@@ -542,6 +542,12 @@ def _refined_point_of(ref: RefineResult, sub: Tracks, sub_points: np.ndarray, nu
     return point_of
 
 
+def _inlier_px(config: PipelineConfig) -> float:
+    """The refinement's last reprojection threshold (pixels, working resolution; 2 px without
+    rounds): the inlier test of registration against the refined model and of pair agreement."""
+    return config.refinement.max_error_px[-1] if config.refinement.max_error_px else 2.0
+
+
 def _partner_ranking(u: int, position: np.ndarray, sim: np.ndarray | None) -> list[int]:
     """Images ranked as partners of ``u``: by global descriptor similarity (when retrieval ran),
     then by distance in the window plan."""
@@ -586,7 +592,7 @@ def _reregister(
             return features(images, u).uv[iu], features(images, j).uv[ij], g.confidence
         return known.get((u, j))
 
-    threshold = config.refinement.max_error_px[-1] if config.refinement.max_error_px else 2.0
+    threshold = _inlier_px(config)
     return reregister(
         ref,
         images.camera_of_image,
@@ -836,14 +842,13 @@ def _run_pipeline(images: ImageSet, config: PipelineConfig, progress, executor: 
         rest = [u for u in range(n) if not in_global[u]]
         with stages.stage("frame registration", total=len(rest)) as advance:
             point_of = _refined_point_of(ref, tracks, global_points, all_tracks.num_points)
-            threshold = config.refinement.max_error_px[-1] if config.refinement.max_error_px else 2.0
             ref, _, failed = register_from_tracks(
                 ref,
                 images.camera_of_image,
                 rest,
                 all_tracks,
                 point_of,
-                threshold,
+                _inlier_px(config),
                 config.reregistration,
                 config.intrinsics_selection,
                 advance,
@@ -894,8 +899,7 @@ def _run_pipeline(images: ImageSet, config: PipelineConfig, progress, executor: 
     dropped = [images.names[i] for i in range(n) if not recon.poses.registered[i]]
     # a pair agrees with the model when its correspondences are within the error the
     # refinement's last round accepts
-    agree_px = config.refinement.max_error_px[-1] if config.refinement.max_error_px else 2.0
-    groups = agreeing_groups(all_matches, recon.poses, recon.cameras, images.camera_of_image, agree_px)
+    groups = agreeing_groups(all_matches, recon.poses, recon.cameras, images.camera_of_image, _inlier_px(config))
     diagnostics, model_warnings = _model_checks(
         rot.outlier, pos.inlier_observations, [g.shape[0] for g in groups]
     )

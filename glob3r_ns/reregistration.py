@@ -301,12 +301,11 @@ def reregister(
     accepted: dict[int, str] = {}
     rejected: dict[int, str] = {}
     lookups: dict[int, dict[tuple[float, float], int]] = {}
+    current = ref  # with the observations of the images accepted so far (partners see them)
     for u, ranked in candidates.items():
         u = int(u)
         if model.registered[u]:
             continue
-        # partners see the observations of the images accepted so far
-        current = model.result(ref)
         pairs, verified = _matches_2d3d(
             u, ranked, model.registered, current.tracks, correspondences, lookups, config
         )
@@ -322,6 +321,7 @@ def reregister(
         conf = np.array([pairs[k] for k in keys], np.float64)
         ok, why = _register_one(u, uv, pid, conf, ref, camera_of_image, model, threshold_px, config, checks)
         if ok:
+            current = model.result(ref)
             median = float(np.median(model.errors[-1]))
             accepted[u] = f"{why} from {len(verified)} verified pairs, median error {median:.2f} px"
         else:
