@@ -10,7 +10,9 @@ VENV := .venv
 $(VENV)/.installed: pyproject.toml
 	@command -v uv >/dev/null 2>&1 || $(PYTHON) -m pip install --quiet uv
 	uv venv --allow-existing -p $(PYTHON) $(VENV)
-	uv pip install -p $(VENV)/bin/python -e ".[dev,ray]"
+	@# --compile-bytecode: what pip does on every install (uv leaves it out by default); without it
+	@# each new process compiles the modules it imports (seconds of every run's start-up).
+	uv pip install --compile-bytecode -p $(VENV)/bin/python -e ".[dev,ray]"
 	@# uv installs packages in parallel, so nerfstudio's own ns-process-data script may be written
 	@# after ours; reinstalling glob3r-ns alone writes our scripts last (see README).
 	uv pip install -p $(VENV)/bin/python --no-deps --reinstall-package glob3r-ns -e .

@@ -13,9 +13,13 @@ Fairness: every method runs in a fresh subprocess on the same image files, uncal
 shared camera of unknown focal, with 2 CPU threads. The clock starts after the method's imports
 (the COLMAP workers never import torch, so their time and peak memory do not include it; ours are
 charged for nothing before reading the first image either). Feature budgets: ours 2000 SIFT
-features per image on a copy of at most 512 px for matching, and up to 1000 features finer than
-that copy holds at working resolution for the final refinement (``ClassicalFrontendConfig``
-``fine_*``), COLMAP 8192 SIFT features at up to 3200 px with exhaustive matching (its defaults).
+features per image on a copy of at most 512 px (with the opt-in fine observations,
+``ClassicalFrontendConfig`` ``fine_*``, also up to 1000 features finer than that copy holds at
+working resolution for the final refinement), COLMAP 8192 SIFT features at up to 3200 px with
+exhaustive matching (its defaults). Bytecode: our package is compiled before the workers start,
+as an installed package is (pip compiles on install, Python on a first import unless
+PYTHONDONTWRITEBYTECODE is set, as it is on our machines); otherwise every worker would compile
+the modules it imports lazily inside its timed run (``make setup`` compiles the environment's).
 Dense depth is not computed for ours here (COLMAP computes none either).
 
 Scores: registration, AUC@30 and AUC@5 (max of relative-rotation and translation-direction error
@@ -149,6 +153,9 @@ def main() -> None:
         print(json.dumps(_worker(args.worker, args.image_dir)))
         return
     check_sets(sets, args.sets, "posed")
+    import compileall
+
+    compileall.compile_dir(Path(__file__).resolve().parents[1] / "glob3r_ns", quiet=1)  # docstring
 
     from glob3r_ns.evaluation.ground_truth import load_ground_truth
     from glob3r_ns.evaluation.metrics import pose_metrics

@@ -15,7 +15,7 @@ What. ``select_intrinsics`` decides per capture, by comparing fits (model select
 inliers, not on a constant fitted to a set):
 
 1. the focal prior: when the pairs did not determine the focal, a few focal hypotheses (factors of
-   the prior) are each placed (the pairs' relative rotations recomputed from their F with that
+   the prior, visited by climbing from the prior: ``IntrinsicsConfig.focal_search``) are each placed (the pairs' relative rotations recomputed from their F with that
    focal, ``relative_poses_for_focal``, rotation averaging and global positioning) and adjusted
    with the intrinsics held; the one that keeps the most observations within the refinement's
    final threshold is the prior (``kitti_short_straight``: 614 px of 614-2458 px, truth 591);
@@ -41,6 +41,7 @@ from __future__ import annotations
 import logging
 from collections.abc import Callable
 from dataclasses import dataclass, replace
+from typing import Literal
 
 import numpy as np
 
@@ -72,6 +73,12 @@ class IntrinsicsConfig:
     focal_hypotheses: tuple[float, ...] = (0.5, 0.71, 1.0, 1.41, 2.0)
     """Factors of the prior focal tried when the pairs do not determine the focal (a factor of 4
     in steps of sqrt(2): the refinement then recovers the focal from within ~20 %, or holds it)."""
+    focal_search: Literal["climb", "all"] = "climb"
+    """How the focal hypotheses are visited. "climb": the prior's factor (1.0) and its two
+    neighbours, then on towards the better neighbour while the score (inlier observations) rises;
+    the same choice as scoring all of them wherever the scores are unimodal over the factors (as
+    measured on every posed set that tries them: nerf_synthetic_lego, kitti_short_straight,
+    dtu_scan65), with one or two placements fewer. "all": every factor."""
     free_inlier_tolerance: float = 0.02
     """The free fit is taken when it keeps at least (1 - this) of the held fit's inlier observations."""
     max_focal_spread: float = 0.02
@@ -268,6 +275,36 @@ def decision_sample(tracks: Tracks, max_observations: int, seed: int = 0) -> np.
     return mask
 
 
+def _search_order(factors: tuple[float, ...], search: str, score: Callable[[float], int]):
+    """The factors ``select_intrinsics`` still has to score after the climb (``focal_search``):
+    none when the climb (which calls ``score``) found a placement, all the others when it placed
+    nothing; every factor for "all" (or fewer than three)."""
+    if search == "all" or len(factors) < 3:
+        return list(factors)
+    if search != "climb":
+        raise ValueError(f"unknown focal_search {search!r}; use 'climb' or 'all'")
+    order = sorted(factors)
+    done: dict[int, int] = {}
+
+    def at(k: int) -> int:
+        if k not in done:
+            done[k] = score(order[k])
+        return done[k]
+
+    k = int(np.argmin(np.abs(np.log(order))))  # the prior itself
+    centre = at(k)
+    left = at(k - 1) if k > 0 else -1
+    right = at(k + 1) if k + 1 < len(order) else -1
+    if max(left, right) > centre:
+        step = -1 if left > right else 1
+        k += step
+        while 0 <= k + step < len(order) and at(k + step) > at(k):
+            k += step
+    if max(done.values()) >= 0:
+        return []
+    return [f for i, f in enumerate(order) if i not in done]
+
+
 def select_intrinsics(
     start: Callable[[Cameras], tuple[Poses, np.ndarray, Tracks]],
     cameras: Cameras,
@@ -305,20 +342,27 @@ def select_intrinsics(
     from_pairs = np.broadcast_to(np.asarray(focal_from_pairs, dtype=bool), (cameras.num_cameras,))
     known = from_pairs | (False if informed_prior is None else np.asarray(informed_prior, dtype=bool))
     factors = (1.0,) if known.all() else config.focal_hypotheses
-    for factor in factors:
+    # scoring needs the inliers only: the first round's looser adjustment, no final one (the
+    # chosen hypothesis is refined again below, held and free)
+    score_config = replace(held_config, max_error_px=held_config.max_error_px[:1], final_ba=False)
+
+    def score(factor: float) -> int:
+        """Place and score one hypothesis (-1: it placed fewer than two images); keeps the best."""
+        nonlocal best
         cams = replace(cameras, params=np.array(cameras.params))
         cams.params[~known, :2] *= factor
         poses, points, tracks = decide(cams)
         if poses.registered.sum() < 2:
-            continue
-        # scoring needs the inliers only: the first round's looser adjustment, no final one (the
-        # chosen hypothesis is refined again below, held and free)
-        score_config = replace(held_config, max_error_px=held_config.max_error_px[:1], final_ba=False)
+            return -1
         ref = refine(poses, cams, camera_of_image, points, tracks, score_config)
         n = _kept(ref, threshold)
         kept[f"held at {cams.params[0, 0]:.1f} px"] = n
         if best is None or n > best[0]:
             best = (n, cams, ref, (poses, points, tracks))
+        return n
+
+    for factor in _search_order(factors, config.focal_search, score):
+        score(factor)
     if best is None and start_sample is not None:  # the sample placed too little: decide on all
         return select_intrinsics(
             start, cameras, camera_of_image, refine_config, focal_from_pairs, config, None, informed_prior

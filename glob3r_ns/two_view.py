@@ -37,6 +37,7 @@ __all__ = [
     "homography",
     "pose_from_homography",
     "pose_support",
+    "ransac_iterations",
     "recover_pose",
     "sampson_error",
     "well_spread",
@@ -55,6 +56,18 @@ def well_spread(p: np.ndarray, minimal: int) -> bool:
         return False
     s = np.linalg.svd(p - p.mean(0), compute_uv=False)
     return bool(s[1] > 1e-9 * max(s[0], 1e-300))
+
+
+def ransac_iterations(inlier_ratio: float, sample_size: int, confidence: float) -> int:
+    """RANSAC iterations that draw, with probability ``confidence``, at least one sample of
+    ``sample_size`` inliers when a model explains ``inlier_ratio`` of the points:
+    ``log(1 - confidence) / log(1 - inlier_ratio ** sample_size)``, rounded up (at least 1)."""
+    p = float(inlier_ratio) ** sample_size
+    if p >= 1.0:
+        return 1
+    if p <= 0.0:
+        raise ValueError(f"inlier_ratio must be in (0, 1], got {inlier_ratio}")
+    return max(1, int(np.ceil(np.log1p(-confidence) / np.log1p(-p))))
 
 
 def _valid_model(M: np.ndarray | None, mask: np.ndarray | None, m: int) -> bool:

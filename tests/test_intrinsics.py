@@ -220,9 +220,8 @@ def test_focal_hypotheses_and_fixed_point_only_for_cameras_the_pairs_left_undete
         seen.append(c.params[:, 0].copy())
         return sc.poses, sc.points, sc.tracks
 
-    ref, _ = select_intrinsics(
-        start, cams, camera_of_image, RefineConfig(), np.array([True, False]), IntrinsicsConfig()
-    )
+    every = IntrinsicsConfig(focal_search="all")
+    ref, _ = select_intrinsics(start, cams, camera_of_image, RefineConfig(), np.array([True, False]), every)
     n_h = len(IntrinsicsConfig().focal_hypotheses)
     hyp = np.array(seen[:n_h])  # one placement per hypothesis (then the fixed-point check's)
     assert len(seen) >= n_h
@@ -233,11 +232,40 @@ def test_focal_hypotheses_and_fixed_point_only_for_cameras_the_pairs_left_undete
     both = []
     select_intrinsics(
         lambda c: (both.append(c.params[:, 0].copy()), (sc.poses, sc.points, sc.tracks))[1],
-        cams, camera_of_image, RefineConfig(), False, IntrinsicsConfig(),
+        cams, camera_of_image, RefineConfig(), False, every,
     )
     both = np.array(both[:n_h])
     np.testing.assert_allclose(both[:, 0], both[:, 1])
     np.testing.assert_allclose(both[:, 0] / cams.params[0, 0], IntrinsicsConfig().focal_hypotheses)
+
+
+@pytest.mark.parametrize("prior_off", [1.0, 0.5])
+def test_focal_climb_places_fewer_hypotheses_and_chooses_what_scoring_all_does(prior_off):
+    """The climb (``focal_search``) scores the prior and its neighbours, then goes on towards the
+    better one while the score rises: with the prior right it stops after three placements, with
+    the prior half the true focal it climbs to the factor 2; its choice is the one of scoring all."""
+    from glob3r_ns.intrinsics import select_intrinsics
+
+    sc = make_scene(10, 40, noise_px=0.3, seed=4)
+    cams = replace(sc.cameras, params=np.array(sc.cameras.params))
+    cams.params[:, :2] *= prior_off
+    held = replace(RefineConfig(), ba=replace(RefineConfig().ba, refine_focal=False, refine_distortion=False))
+    out = {}
+    for search in ("all", "climb"):
+        seen = []
+
+        def start(c: Cameras, seen: list = seen):
+            seen.append(round(float(c.params[0, 0] / cams.params[0, 0]), 2))
+            return sc.poses, sc.points, sc.tracks
+
+        _, decision = select_intrinsics(
+            start, cams, sc.camera_of_image, held, False, IntrinsicsConfig(focal_search=search)
+        )
+        out[search] = (decision.prior_focal[0], seen)
+    (f_all, seen_all), (f_climb, seen_climb) = out["all"], out["climb"]
+    assert seen_all == [0.5, 0.71, 1.0, 1.41, 2.0]
+    assert seen_climb == ([1.0, 0.71, 1.41] if prior_off == 1.0 else [1.0, 0.71, 1.41, 2.0])
+    assert f_climb == f_all and abs(f_all / sc.cameras.params[0, 0] - 1) < 1e-9
 
 
 @pytest.mark.slow

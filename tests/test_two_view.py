@@ -199,3 +199,13 @@ def test_pairs_that_crash_usac_are_kept_by_their_homography():
         assert fit is None or fit[0].shape == (3, 3)
         _, inliers = two_view.homography(uv_i, uv_j, 1.5)
         assert inliers.mean() > 0.8
+
+
+@pytest.mark.parametrize("ratio,size,confidence", [(0.8, 4, 0.999), (0.5, 7, 0.99), (0.3, 4, 0.999)])
+def test_ransac_iterations_are_the_fewest_that_reach_the_confidence(ratio, size, confidence):
+    n = two_view.ransac_iterations(ratio, size, confidence)
+    miss = 1.0 - ratio**size  # a sample holds an outlier
+    assert miss**n <= 1.0 - confidence < miss ** (n - 1)
+    assert two_view.ransac_iterations(1.0, size, confidence) == 1
+    with pytest.raises(ValueError):
+        two_view.ransac_iterations(0.0, size, confidence)

@@ -251,7 +251,9 @@ class PairGeometry:
     @property
     def h_ratio(self) -> float:
         """Fraction of the pair's inliers that one homography explains (COLMAP's H/F inlier
-        ratio): near 1 for a plane or a rotating camera, where F is not determined."""
+        ratio): near 1 for a plane or a rotating camera, where F is not determined. Exact with
+        the RANSAC confidence where it reaches ``planar_h_ratio``, a lower bound below it (the
+        RANSAC draws only the samples that test needs)."""
         return self.num_h_inliers / max(self.idx_i.shape[0], 1)
 
 
@@ -537,9 +539,14 @@ class ClassicalFrontend:
                 return None
             F = np.linalg.inv(Kj).T @ E @ np.linalg.inv(Ki)
         # How much of the pair one homography explains (H/F inlier ratio): decides in ``_pose``
-        # whether the pose may come from the homography's decomposition (planar pairs).
+        # whether the pose may come from the homography's decomposition (planar pairs). Only
+        # whether the ratio reaches ``planar_h_ratio`` is asked, so RANSAC draws the samples that
+        # find such a homography with the RANSAC confidence (14 at 0.8 and 0.999), not the up to
+        # ``ransac_max_iters`` a pair that one plane does not explain would use; below the ratio
+        # the count it returns is a lower bound, and nothing reads it but that comparison.
         H, num_h = None, 0
-        hfit = two_view.homography(uv_i[inl], uv_j[inl], thr, cfg.ransac_confidence, cfg.ransac_max_iters)
+        iters = min(cfg.ransac_max_iters, two_view.ransac_iterations(cfg.planar_h_ratio, 4, cfg.ransac_confidence))
+        hfit = two_view.homography(uv_i[inl], uv_j[inl], thr, cfg.ransac_confidence, iters)
         if hfit is not None:
             H, num_h = hfit[0] / np.linalg.norm(hfit[0]), int(hfit[1].sum())
         return PairGeometry(i, j, ids_i[inl], ids_j[inl], conf[inl], F / np.linalg.norm(F), m, H, num_h)
