@@ -148,7 +148,12 @@ def main() -> None:
     ap.add_argument("--json", type=Path, help="also write all rows to this JSON file")
     ap.add_argument("--poses", type=Path, help="also write each run's poses to DIR/SET__METHOD.json "
                     "(names, world-to-camera R and t, registered, focal in pixels of the set's images)")
+    ap.add_argument("--from-json", type=Path, help="only print the ratios of rows a run wrote with --json")
     args = ap.parse_args()
+    if args.from_json:
+        rows = json.loads(args.from_json.read_text())
+        print_ratios(rows, list(dict.fromkeys(r["set"] for r in rows)))
+        return
     if args.worker:
         print(json.dumps(_worker(args.worker, args.image_dir)))
         return
@@ -205,9 +210,21 @@ def main() -> None:
             )
     if args.json:
         args.json.write_text(json.dumps(rows, indent=1))
+    print_ratios(rows, args.sets)
+
+
+def _auc_ratio(auc: float, best: float) -> str:
+    """auc / best to three decimals; "inf" where COLMAP's AUC@30 is 0 (e.g. it registered 2 of 51)."""
+    return f"{auc / best:.3f}" if best > 0 else ("inf" if auc > 0 else "nan")
+
+
+def print_ratios(rows: list[dict], sets: list[str]) -> None:
+    """The per-set ratios against COLMAP measured in the same run (rows: as ``--json`` writes)."""
     print()
-    for key in args.sets:
+    for key in sets:
         by = {r["method"]: r for r in rows if r["set"] == key}
+        if not by:
+            continue
         best = max((by[m]["auc30"] for m in ("colmap", "glomap") if m in by), default=float("nan"))
         parts = []
         for method in OURS:
@@ -218,7 +235,7 @@ def main() -> None:
             said = [w for w in by[method].get("warnings", []) if not w.startswith("intrinsics:")]
             if auc < 0.9 * best and not said and "error" not in by[method]:
                 flag = " COLLAPSED SILENTLY"
-            parts.append(f"{method} AUC@30/best-COLMAP {auc / best:.3f}{flag}")
+            parts.append(f"{method} AUC@30/best-COLMAP {_auc_ratio(auc, best)}{flag}")
         explicit = [by[m]["auc30"] for m in ("ours-sequential", "ours-exhaustive") if m in by]
         if "ours" in by and explicit:
             parts.append(f"auto - better explicit mode {by['ours']['auc30'] - max(explicit):+.3f}")
