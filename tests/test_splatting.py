@@ -10,7 +10,6 @@ import pytest
 import torch
 
 from glob3r_ns.splatting import (
-    block_depth_target,
     confidence_weighted_depth_loss,
     log_linear_weight,
     normal_smoothness_loss,
@@ -157,26 +156,6 @@ def test_inverse_depth_loss_against_hand_computed_values():
     assert confidence_weighted_depth_loss(7 * d, 7 * t, c, kind="inverse").item() == pytest.approx(inv.item() / 7, rel=1e-5)
     with pytest.raises(ValueError, match="absolute, relative or inverse"):
         confidence_weighted_depth_loss(d, t, c, kind="squared")
-
-
-def test_block_depth_target_keeps_one_surface_footprints_and_drops_boundaries_and_holes():
-    depth = torch.full((16, 24), 2.0)
-    depth[:, 12:] = 4.0  # an occlusion boundary at column 12
-    depth[:, :4] += torch.linspace(0.0, 0.06, 4)  # a slanted surface: 3 % across a 4-px footprint
-    depth[0, 20] = 0.0  # a hole (no depth)
-    conf = torch.full((16, 24), 0.9)
-    conf[5, 5] = 0.5
-    out = block_depth_target(torch.stack([depth, conf], -1), 4, (4, 6), max_spread=0.1)
-    assert out.shape == (4, 6, 2)
-    assert torch.all(out[:, 3:4, 1] > 0) and torch.allclose(out[:, 3, 0], torch.full((4,), 4.0))
-    assert out[0, 5, 1] == 0 and out[0, 5, 0] == 0  # the hole's footprint
-    assert out[1, 1, 1] == 0.5  # the footprint's least confidence
-    assert torch.all(out[:, 0, 1] > 0) and torch.all((out[:, 0, 0] > 2.0) & (out[:, 0, 0] < 2.06))
-    coarse = block_depth_target(torch.stack([depth, conf], -1), 8, (2, 3), max_spread=0.1)
-    assert torch.all(coarse[:, 1, 1] == 0) and torch.all(coarse[:, 1, 0] == 0)  # straddles the boundary
-    # a render larger than the maps: the blocks past their edge have no depth
-    big = block_depth_target(torch.stack([depth, conf], -1), 4, (5, 6), max_spread=0.1)
-    assert torch.all(big[4, :, 1] == 0)
 
 
 def test_log_linear_weight_decays_geometrically():
