@@ -202,8 +202,6 @@ def run_splatfacto(split_json: Path, args, seed: int) -> dict[str, float]:
         cfg.pipeline.model.depth_loss_type = args.splat_depth_type
         cfg.pipeline.model.depth_loss_mult_final = args.splat_depth_final if depth else None
         cfg.pipeline.model.depth_loss_start_step = args.splat_depth_start
-        if depth and args.splat_depth_footprint is not None:
-            cfg.pipeline.datamanager.dataparser.depth_footprint_spread = args.splat_depth_footprint
         if init is not None:
             cfg.pipeline.datamanager.dataparser.init_points = init
         init = cfg.pipeline.datamanager.dataparser.init_points
@@ -239,9 +237,6 @@ def main() -> None:
                         help="glob3r-splatfacto's depth_loss_type (default: the method's)")
     parser.add_argument("--splat-depth-start", type=int, default=None,
                         help="glob3r-splatfacto's depth_loss_start_step (no depth loss before it; default: the method's)")
-    parser.add_argument("--splat-depth-footprint", type=float, default=None,
-                        help="glob3r-data's depth_footprint_spread for the side with the depth loss (the median depth "
-                             "over each downscaled pixel's footprint, none across boundaries; default: the parser's)")
     parser.add_argument("--max-points", type=int, default=3000, help="seed points kept (both sides)")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--units-only", action="store_true",

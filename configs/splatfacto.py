@@ -57,7 +57,6 @@ from nerfstudio.models.splatfacto import RGB2SH, SplatfactoModel, SplatfactoMode
 
 from glob3r_ns.export import CONFIDENCE_SCALE
 from glob3r_ns.splatting import (
-    block_depth_target,
     confidence_weighted_depth_loss,
     log_linear_weight,
     normal_smoothness_loss,
@@ -213,11 +212,6 @@ class Glob3rSplatDataParserConfig(Glob3rDataParserConfig):
     init_subsample: Literal["voxel", "random"] = "random"
     """How ``max_init_points`` are chosen: one per voxel of a grid sized to fit the count
     (``voxel_subsample``: spread over space), or a fixed-seed random subset (follows density)."""
-    depth_footprint_spread: float | None = None
-    """With ``downscale_factor`` > 1, the depth of a downscaled pixel: None = the ``depths_N``
-    map (nearest-neighbour); a fraction = the median of the full-size depth over the pixel's
-    footprint, confidence 0 where the footprint holds a pixel without depth or depths spread by
-    more than this of the median (occlusion boundaries: ``splatting.block_depth_target``)."""
 
 
 @dataclass
@@ -232,7 +226,6 @@ class Glob3rSplatDataParser(Glob3rDataParser):
         data_dir = cfg.data.parent if cfg.data.suffix == ".json" else cfg.data
         dense = data_dir / DENSE_PLY
         meta = out.metadata
-        meta["depth_footprint_spread"] = cfg.depth_footprint_spread
         cap = cfg.max_init_points
         if cfg.load_3D_points and cfg.init_points != "sparse" and dense.is_file():
             xyz, rgb = read_ply_points(dense)
@@ -308,24 +301,7 @@ class Glob3rSplatDataset(InputDataset):
         camera = self._dataparser_outputs.cameras[i]
         height, width = int(camera.height), int(camera.width)
         scale = self.depth_unit_scale_factor * self._dataparser_outputs.dataparser_scale
-        path = Path(self.depth_filenames[i])
-        spread = self.metadata.get("depth_footprint_spread")
-        full = path.parent.parent / "depth" / path.name
-        if spread is not None and path.parent.name.startswith("depths_") and full.is_file():
-            raw = cv2.imread(str(full), cv2.IMREAD_UNCHANGED)
-            if raw is None:
-                raise FileNotFoundError(f"Could not read depth map {full}")
-            factor = max(1, round(raw.shape[0] / height))
-            packed = self._packed(full, i, raw.shape[0], raw.shape[1], scale)
-            packed = block_depth_target(torch.from_numpy(packed), factor, (height, width), spread).numpy()
-        else:
-            packed = self._packed(path, i, height, width, scale)
-        packed = _undistort_like_image(packed, camera)
-        return {"depth_image": torch.from_numpy(packed)}
-
-    def _packed(self, path: Path, i: int, height: int, width: int, scale: float) -> np.ndarray:
-        """(height, width, 2) float32: the depth of ``path`` in scene units and its confidence."""
-        depth = get_depth_image_from_path(path, height, width, scale)[..., 0].numpy()
+        depth = get_depth_image_from_path(self.depth_filenames[i], height, width, scale)[..., 0].numpy()
         if self.confidence_filenames is not None:
             raw = cv2.imread(str(self.confidence_filenames[i]), cv2.IMREAD_UNCHANGED)
             if raw is None:
@@ -333,7 +309,9 @@ class Glob3rSplatDataset(InputDataset):
             conf = cv2.resize(raw.astype(np.float32) / CONFIDENCE_SCALE, (width, height), cv2.INTER_NEAREST)
         else:
             conf = (depth > 0).astype(np.float32)
-        return np.stack([depth, conf * (depth > 0)], -1).astype(np.float32)
+        packed = np.stack([depth, conf * (depth > 0)], -1).astype(np.float32)
+        packed = _undistort_like_image(packed, camera)
+        return {"depth_image": torch.from_numpy(packed)}
 
 
 def _undistort_like_image(maps: np.ndarray, camera: Cameras) -> np.ndarray:
@@ -378,11 +356,6 @@ class Glob3rSplatfactoModelConfig(SplatfactoModelConfig):
     blended inverse depth; here the inverse of the expected depth)."""
     min_depth_confidence: float = 0.0
     """Pixels of confidence at or below this carry no depth loss."""
-    depth_footprint_spread: float | None = None
-    """On images downscaled by the data manager, the target of a rendered pixel: None = the
-    full-size depth map's sample at the pixel's centre; a fraction = the median over the pixel's
-    footprint, with no depth loss where the footprint holds a pixel without depth or depths spread
-    by more than this of the median (occlusion boundaries: ``splatting.block_depth_target``)."""
     normal_smoothness_mult: float = 0.0
     """Weight of the edge-aware smoothness of the rendered depth's normals (0 = off)."""
     rasterizer: Literal["auto", "cuda", "reference"] = "auto"
@@ -516,9 +489,7 @@ class Glob3rSplatfactoModel(SplatfactoModel):
             )
         packed = batch["depth_image"].to(self.device)
         d = self._get_downscale_factor()
-        if d > 1 and self.config.depth_footprint_spread is not None:
-            packed = block_depth_target(packed, d, shape, self.config.depth_footprint_spread)
-        elif d > 1:
+        if d > 1:
             packed = packed[d // 2 :: d, d // 2 :: d]
         packed = packed[: shape[0], : shape[1]]
         if packed.shape[:2] != shape:

@@ -37,7 +37,6 @@ from torch import Tensor
 __all__ = [
     "DepthLossType",
     "RenderMode",
-    "block_depth_target",
     "confidence_weighted_depth_loss",
     "log_linear_weight",
     "normal_smoothness_loss",
@@ -283,30 +282,6 @@ def _composite(
 DepthLossType = Literal["absolute", "relative", "inverse"]
 """absolute: |D - D*| (scene units); relative: |D - D*| / D* (unitless); inverse: |1/D - 1/D*|
 (1 / scene units), the form of the official 3DGS depth regularisation (Kerbl et al. 2024)."""
-
-
-def block_depth_target(packed: Tensor, factor: int, shape: tuple[int, int], max_spread: float) -> Tensor:
-    """Depth and confidence of a 1/``factor`` render from full-size maps, per pixel footprint.
-
-    packed: (H, W, 2) depth (0: none) and confidence at full size; shape: the render's (h, w).
-    Returns (h, w, 2): per ``factor`` x ``factor`` block the median depth and the smallest
-    confidence, the confidence set to 0 where the block is not one surface: a pixel of it has no
-    depth (the block reaches sky or a textureless region) or its depths spread by more than
-    ``max_spread`` of the median (an occlusion boundary, where the render's expected depth blends
-    the two surfaces as its colour does and no single depth is right). Blocks past the maps'
-    edge count as without depth.
-    """
-    h, w = shape
-    full = torch.zeros(h * factor, w * factor, 2, dtype=packed.dtype, device=packed.device)
-    hh, ww = min(full.shape[0], packed.shape[0]), min(full.shape[1], packed.shape[1])
-    full[:hh, :ww] = packed[:hh, :ww, :2]
-    blocks = full.reshape(h, factor, w, factor, 2).permute(0, 2, 1, 3, 4).reshape(h, w, factor * factor, 2)
-    depth, conf = blocks[..., 0], blocks[..., 1]
-    med = depth.median(dim=-1).values
-    lo, hi = depth.min(dim=-1).values, depth.max(dim=-1).values
-    one_surface = (lo > 0) & (hi - lo <= max_spread * med)
-    c = torch.where(one_surface, conf.min(dim=-1).values, torch.zeros_like(med))
-    return torch.stack([torch.where(one_surface, med, torch.zeros_like(med)), c], -1)
 
 
 def confidence_weighted_depth_loss(
