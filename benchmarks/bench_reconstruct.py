@@ -160,7 +160,8 @@ def main() -> None:
     check_sets(sets, args.sets, "posed")
     import compileall
 
-    compileall.compile_dir(Path(__file__).resolve().parents[1] / "glob3r_ns", quiet=1)  # docstring
+    # bytecode as an installed package has it (the docstring's "Bytecode"), before any worker
+    compileall.compile_dir(Path(__file__).resolve().parents[1] / "glob3r_ns", quiet=1)
 
     from glob3r_ns.evaluation.ground_truth import load_ground_truth
     from glob3r_ns.evaluation.metrics import pose_metrics

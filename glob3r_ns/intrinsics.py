@@ -15,9 +15,10 @@ What. ``select_intrinsics`` decides per capture, by comparing fits (model select
 inliers, not on a constant fitted to a set):
 
 1. the focal prior: when the pairs did not determine the focal, a few focal hypotheses (factors of
-   the prior, visited by climbing from the prior: ``IntrinsicsConfig.focal_search``) are each placed (the pairs' relative rotations recomputed from their F with that
-   focal, ``relative_poses_for_focal``, rotation averaging and global positioning) and adjusted
-   with the intrinsics held; the one that keeps the most observations within the refinement's
+   the prior, visited by climbing from the prior: ``IntrinsicsConfig.focal_search``) are each
+   placed (the pairs' relative rotations recomputed from their F with that focal,
+   ``relative_poses_for_focal``, rotation averaging and global positioning) and adjusted with
+   the intrinsics held; the one that keeps the most observations within the refinement's
    final threshold is the prior (``kitti_short_straight``: 614 px of 614-2458 px, truth 591);
 2. free against held: the refinement runs with the intrinsics free and with them held at the
    prior. The free fit is taken only when its camera is plausible (``camera_problems``: finite, a
@@ -275,12 +276,15 @@ def decision_sample(tracks: Tracks, max_observations: int, seed: int = 0) -> np.
     return mask
 
 
-def _search_order(factors: tuple[float, ...], search: str, score: Callable[[float], int]):
-    """The factors ``select_intrinsics`` still has to score after the climb (``focal_search``):
-    none when the climb (which calls ``score``) found a placement, all the others when it placed
-    nothing; every factor for "all" (or fewer than three)."""
+def _score_hypotheses(factors: tuple[float, ...], search: str, score: Callable[[float], int]) -> None:
+    """Call ``score`` (factor -> inlier count, -1 when it placed nothing) on the focal hypotheses
+    that ``focal_search`` visits: "all" (or fewer than three factors) every factor in order;
+    "climb" the prior's factor and its two neighbours, then on towards the better one while the
+    score rises, and every other factor only when none of those placed anything."""
     if search == "all" or len(factors) < 3:
-        return list(factors)
+        for factor in factors:
+            score(factor)
+        return
     if search != "climb":
         raise ValueError(f"unknown focal_search {search!r}; use 'climb' or 'all'")
     order = sorted(factors)
@@ -300,9 +304,9 @@ def _search_order(factors: tuple[float, ...], search: str, score: Callable[[floa
         k += step
         while 0 <= k + step < len(order) and at(k + step) > at(k):
             k += step
-    if max(done.values()) >= 0:
-        return []
-    return [f for i, f in enumerate(order) if i not in done]
+    if max(done.values()) < 0:
+        for i in range(len(order)):
+            at(i)
 
 
 def select_intrinsics(
@@ -361,8 +365,7 @@ def select_intrinsics(
             best = (n, cams, ref, (poses, points, tracks))
         return n
 
-    for factor in _search_order(factors, config.focal_search, score):
-        score(factor)
+    _score_hypotheses(factors, config.focal_search, score)
     if best is None and start_sample is not None:  # the sample placed too little: decide on all
         return select_intrinsics(
             start, cameras, camera_of_image, refine_config, focal_from_pairs, config, None, informed_prior
