@@ -1,10 +1,14 @@
 """Rounds of bundle adjustment, outlier filtering and re-triangulation.
 
 Each round: bundle adjustment; drop observations whose reprojection error exceeds the round's
-threshold; drop points left with fewer than two observations or whose largest triangulation
+threshold or whose point lies behind their camera (a point far out along its rays projects to
+the same pixel from behind, so the reprojection error alone does not see it; COLMAP's error of
+such an observation is infinite); drop points left with fewer than two observations or whose largest triangulation
 angle is too small (depth along the ray is then unconstrained); re-triangulate the points that
 lost observations linearly from the rest with the refined poses and intrinsics (the others are
-kept at their adjusted positions). A final bundle adjustment follows the last round. The
+kept at their adjusted positions). A final bundle adjustment follows the last round; observations
+it leaves behind their camera are dropped after it, with the points that are then seen once or
+under too small an angle. The
 adjustments before filtering only need to be close enough to classify outliers, so they run
 with a looser stopping rule; an adjustment is skipped (the previous result reused) when the
 filtering before it removed nothing and the previous adjustment converged. Every step returns
@@ -25,6 +29,7 @@ from glob3r_ns.types import Cameras, Poses, Tracks
 __all__ = [
     "RefineConfig",
     "RefineResult",
+    "in_front",
     "refine",
     "reprojection_errors",
     "triangulate_tracks",
@@ -147,7 +152,7 @@ def refine(
         rounds.append(res)
         poses, cameras, points = res.poses, res.cameras, res.points
         err = np.linalg.norm(res.residuals, axis=1)
-        keep = registered[tracks.image_ids] & (err <= threshold)
+        keep = registered[tracks.image_ids] & (err <= threshold) & in_front(poses, points, tracks)
         num_obs = tracks.num_observations
         lost = np.bincount(tracks.point_ids[~keep], minlength=tracks.num_points) > 0
         tracks, old = tracks.subset_with_index(keep)
@@ -188,7 +193,25 @@ def refine(
         err = np.linalg.norm(res.residuals, axis=1)
     else:
         err = reprojection_errors(poses, cameras, camera_of_image, points, tracks, config.ba)
+    front = in_front(poses, points, tracks)
+    if not front.all():
+        log.info("refine: dropped %d observations behind their camera after the final adjustment",
+                 int((~front).sum()))
+        tracks, old = tracks.subset_with_index(front)
+        points, point_index = points[old], point_index[old]
+        ok = triangulation_angles_deg(points, poses, tracks) >= config.min_triangulation_angle_deg
+        tracks, old = tracks.subset_with_index(ok[tracks.point_ids])
+        points, point_index = points[old], point_index[old]
+        err = reprojection_errors(poses, cameras, camera_of_image, points, tracks, config.ba)
     return RefineResult(poses, cameras, points, tracks, err, point_index, rounds)
+
+
+def in_front(poses: Poses, points: np.ndarray, tracks: Tracks) -> np.ndarray:
+    """(O,) bool: the observation's point has a positive depth in its camera."""
+    R, t = poses.R[tracks.image_ids], poses.t[tracks.image_ids]
+    z = np.einsum("oj,oj->o", R[:, 2], points[tracks.point_ids]) + t[:, 2]
+    return z > 0
+
 
 
 def reprojection_errors(poses, cameras, camera_of_image, points, tracks, ba: BAConfig) -> np.ndarray:

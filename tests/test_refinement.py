@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import torch
 
 from glob3r_ns.bundle_adjustment import BAConfig
 from glob3r_ns.geometry import umeyama
-from glob3r_ns.refinement import RefineConfig, refine, triangulate_tracks, triangulation_angles_deg
+from glob3r_ns.refinement import RefineConfig, in_front, refine, triangulate_tracks, triangulation_angles_deg
 from glob3r_ns.types import Poses, Tracks
 from tests.test_bundle_adjustment import make_scene, perturb, pose_errors, with_outliers
 
@@ -81,6 +82,38 @@ def test_refine_drops_points_with_small_triangulation_angle():
     assert tr.num_points not in res.point_index
     assert res.tracks.num_points == tr.num_points
 
+
+
+@pytest.mark.parametrize("rounds", [(4.0,), ()])
+def test_refine_drops_points_behind_their_cameras(rounds):
+    """A point far behind two cameras, observed where the point as far in front would be: both
+    reprojection errors are ~0 (x/z, y/z do not see the sign), yet no such observation exists.
+    Dropped by the rounds' filter and, with no round, after the final adjustment, even with the
+    angle test off; COLMAP's error of it would be infinite."""
+    sc = make_scene(8, 30, noise_px=0.3, seed=24)
+    d = sc.poses.R[0][2] + sc.poses.R[1][2]
+    d /= np.linalg.norm(d)
+    front, behind = sc.poses.centers[0] + 1e6 * d, sc.poses.centers[0] - 1e6 * d
+    uv = []
+    for i in (0, 1):
+        xc = sc.poses.R[i] @ front + sc.poses.t[i]
+        uv.append(sc.cameras.params[0, :2] * xc[:2] / xc[2] + sc.cameras.params[0, 2:4])
+    tr = sc.tracks
+    tracks = Tracks(
+        np.r_[tr.image_ids, [0, 1]],
+        np.r_[tr.point_ids, [tr.num_points, tr.num_points]],
+        np.r_[tr.uv, np.array(uv)],
+        np.r_[tr.confidence, [1.0, 1.0]],
+        tr.num_points + 1,
+    )
+    points = np.r_[sc.points, behind[None]]
+    assert not in_front(sc.poses, points, tracks)[-2:].any()
+    cfg = RefineConfig(max_error_px=rounds, min_triangulation_angle_deg=0.0)
+    res = refine(sc.poses, sc.cameras, sc.camera_of_image, points, tracks, cfg)
+    assert tr.num_points not in res.point_index
+    assert in_front(res.poses, res.points, res.tracks).all()
+    assert res.reprojection_error.shape == (res.tracks.num_observations,)
+    assert res.tracks.num_points == tr.num_points  # nothing else lost
 
 def test_refine_reuses_adjustment_when_nothing_is_filtered():
     # clean observations: no round removes anything, so the second filtering round reuses the
