@@ -28,9 +28,11 @@ inliers, not on a constant fitted to a set):
    adjustment trade it for structure and loses inliers. When the fully free camera is implausible,
    the focal alone is freed (distortion held at its prior) before falling back to the held fit.
    From an uninformed prior the freed focal must also be a fixed point: placing the cameras again
-   with it and adjusting once more must leave it within ``max_focal_spread`` (on a synthetic
-   forward drive it drifts 8 % per pass; on ``kitti_short_straight``, whose slight turns fix it,
-   it lands on the true focal).
+   with it and adjusting once more, repeated up to ``max_focal_passes`` times, must bring it back
+   within ``max_focal_spread`` of a value it had before (on a synthetic forward drive it drifts
+   8 % per pass, one way; on ``kitti_short_straight``, whose slight turns fix it, it lands on the
+   true focal at 1024 px, and at 512 px it circles it: from the prior 614 px, 2.1x the truth
+   295.5 px, through 226.3 -> 292.5 -> 285.4 -> 294.8 -> 285.8 px).
 
 ``image_problems`` re-checks every registered image after refinement (enough inlier observations,
 a well-conditioned pose) so that an image whose observations were all removed as outliers is
@@ -87,6 +89,11 @@ class IntrinsicsConfig:
     cameras again with the freed focal and adjusting once more moves it by less than this
     log-ratio (2 %): a fixed point, not a step along a flat valley (measured on a synthetic forward
     drive: 8 % per pass)."""
+    max_focal_passes: int = 4
+    """Most placements of the fixed-point check: placing the cameras with the freed focal and
+    adjusting again is repeated until the focal returns within ``max_focal_spread`` of a value of
+    an earlier pass; a focal that has not after this many passes is not determined (a drift
+    along a flat valley keeps going one way: 8 % per pass on the synthetic forward drive)."""
     min_focal_factor: float = 0.05
     """Smallest plausible focal, times max(width, height) (a 170 degree field of view)."""
     max_focal_factor: float = 20.0
@@ -400,18 +407,36 @@ def select_intrinsics(
         if cfg.ba.refine_focal and not from_pairs.all():
             # an uninformed prior: the focal is determined when it is a fixed point of placing the
             # cameras with it and adjusting again; along a flat direction (forward motion) the
-            # adjustment keeps drifting with the bias of the noise instead
-            f_a = ref.cameras.params[:, 0]
-            again = replace(ref.cameras, params=np.array(ref.cameras.params))
-            p2, X2, t2 = decide(again)
-            other = refine(p2, again, camera_of_image, X2, t2, cfg) if p2.registered.sum() >= 2 else None
-            f_b = other.cameras.params[:, 0] if other is not None else np.full_like(f_a, np.nan)
-            spread = float(np.max(np.abs(np.log(f_a / f_b))[~from_pairs]))
+            # adjustment keeps drifting with the bias of the noise instead. A focal far from the
+            # prior may need a few passes to get there (the first placement used the prior's
+            # rotations), and where each placement moves it by a little more than the tolerance
+            # it circles its fixed point: it returns to a value it had before, which a drift never
+            # does. So the passes go on until the focal comes back within ``max_focal_spread`` of
+            # any earlier pass's (the last pass's included: a fixed point)
+            path = [ref.cameras.params[:, 0].copy()]
+            spread = np.inf
+            for _ in range(config.max_focal_passes):
+                again = replace(ref.cameras, params=np.array(ref.cameras.params))
+                p2, X2, t2 = decide(again)
+                other = refine(p2, again, camera_of_image, X2, t2, cfg) if p2.registered.sum() >= 2 else None
+                if other is None or camera_problems(other.cameras, config):
+                    break
+                ref = other
+                f = ref.cameras.params[:, 0]
+                spread = min(float(np.max(np.abs(np.log(f / g))[~from_pairs])) for g in path)
+                path.append(f.copy())
+                if spread <= config.max_focal_spread:
+                    break
             if not spread <= config.max_focal_spread:
                 reasons.append(
-                    f"{name} fit rejected: the focal is not determined (from {cams.params[0, 0]:.1f} px it "
-                    f"reaches {f_a[0]:.1f} px, placed and adjusted again from there {f_b[0]:.1f} px)"
+                    f"{name} fit rejected: the focal is not determined (from {cams.params[0, 0]:.1f} px, "
+                    f"placed and adjusted again {len(path) - 1} times: "
+                    + " -> ".join(f"{f[0]:.1f}" for f in path) + " px)"
                 )
+                continue
+            n = kept[name] = _kept(ref, threshold)
+            if n < (1.0 - config.free_inlier_tolerance) * n_held:
+                reasons.append(f"{name} fit rejected at its fixed point: {n} inlier observations against {n_held} held")
                 continue
         if cfg.ba.refine_focal and informed_prior is not None:
             watch = np.asarray(informed_prior, dtype=bool) & ~from_pairs

@@ -294,3 +294,30 @@ def test_forward_motion_with_an_exif_focal_keeps_it(tmp_path):
     names = [n.replace(".jpg", ".png") for n in rec.names]
     m = pose_metrics(names, rec.poses, gt, focal_pred=rec.cameras.params[rec.camera_of_image, 0])
     assert m.num_registered == 12 and m.auc30 > 0.97, m
+
+
+KITTI = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "kitti_short_straight"
+
+
+@pytest.mark.skipif(not KITTI.is_dir(), reason="needs ../shared/data/kitti_short_straight")
+def test_kitti_at_half_resolution_frees_the_focal_that_circles_its_fixed_point(caplog):
+    """Forward driving at 512 px: the hypotheses keep the prior (614 px, 2.1x the true 295.5 px at
+    that size), the freed focal needs several placements to settle and then moves by a few per cent
+    each time around the truth. Held at the prior the poses were wrong (AUC@30 0.63) and points
+    behind their cameras made COLMAP's mean reprojection error 8e228 px; the focal must come out
+    near the truth and every kept point in front of its cameras."""
+    import json
+
+    from glob3r_ns.refinement import in_front
+
+    with caplog.at_level(logging.INFO, logger="glob3r_ns.intrinsics"):
+        result = reconstruct(KITTI / "images", None, PipelineConfig(max_image_size=512, depth=False))
+    rec = result.reconstruction
+    true_f = json.loads((KITTI / "transforms.json").read_text())["fl_x"] * result.images.scales[0]
+    assert abs(rec.cameras.params[0, 0] / true_f - 1) < 0.03, (rec.cameras.params[0], true_f)
+    assert "freed ['focal']" in caplog.text
+    assert in_front(rec.poses, rec.points, rec.tracks).all()
+    assert np.isfinite(result.mean_reprojection_error) and result.mean_reprojection_error < 1.0
+    gt = load_ground_truth(KITTI / "transforms.json")
+    m = pose_metrics(rec.names, rec.poses, gt, focal_pred=rec.cameras.params[rec.camera_of_image, 0] / result.images.scales)
+    assert m.num_registered == 51 and m.auc30 > 0.95, m
