@@ -181,6 +181,7 @@ def _splat_defaults() -> tuple[str, str, str]:
 def _splat_depth_setting(args) -> str:
     """The depth loss of the runs with one, e.g. "inverse, weight 1.0 -> 0.01 (log-linear over 300 steps)"."""
     start = f", off before step {args.splat_depth_start}" if args.splat_depth_start > 0 else ""
+    start += f", normalised by {args.splat_depth_normalize}"
     if args.splat_depth_final is None:
         return f"{args.splat_depth_type}, weight {args.splat_depth_mult} (constant){start}"
     return (f"{args.splat_depth_type}, weight {args.splat_depth_mult} -> {args.splat_depth_final} "
@@ -202,6 +203,7 @@ def run_splatfacto(split_json: Path, args, seed: int) -> dict[str, float]:
         cfg.pipeline.model.depth_loss_type = args.splat_depth_type
         cfg.pipeline.model.depth_loss_mult_final = args.splat_depth_final if depth else None
         cfg.pipeline.model.depth_loss_start_step = args.splat_depth_start
+        cfg.pipeline.model.depth_loss_normalize = args.splat_depth_normalize
         if init is not None:
             cfg.pipeline.datamanager.dataparser.init_points = init
         init = cfg.pipeline.datamanager.dataparser.init_points
@@ -237,6 +239,8 @@ def main() -> None:
                         help="glob3r-splatfacto's depth_loss_type (default: the method's)")
     parser.add_argument("--splat-depth-start", type=int, default=None,
                         help="glob3r-splatfacto's depth_loss_start_step (no depth loss before it; default: the method's)")
+    parser.add_argument("--splat-depth-normalize", choices=["pixels", "confidence"], default=None,
+                        help="glob3r-splatfacto's depth_loss_normalize (default: the method's)")
     parser.add_argument("--max-points", type=int, default=3000, help="seed points kept (both sides)")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--units-only", action="store_true",
@@ -279,6 +283,10 @@ def main() -> None:
         from glob3r_ns.configs.splatfacto import Glob3rSplatfactoModelConfig
 
         args.splat_depth_start = Glob3rSplatfactoModelConfig().depth_loss_start_step
+    if args.splat_depth_normalize is None:
+        from glob3r_ns.configs.splatfacto import Glob3rSplatfactoModelConfig
+
+        args.splat_depth_normalize = Glob3rSplatfactoModelConfig().depth_loss_normalize
     rows: dict[str, dict[str, list]] = {}
     with tempfile.TemporaryDirectory(prefix="bench_train_depth_") as tmp:
         for out in args.data:

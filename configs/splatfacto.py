@@ -354,6 +354,10 @@ class Glob3rSplatfactoModelConfig(SplatfactoModelConfig):
     """absolute: |D - D*| in scene units; relative: |D - D*| / D* (unitless); inverse:
     |1/D - 1/D*| in 1 / scene units (the official 3DGS depth regularisation's form, there on
     blended inverse depth; here the inverse of the expected depth)."""
+    depth_loss_normalize: Literal["pixels", "confidence"] = "confidence"
+    """pixels: sum(c r) over the image's pixel count, so a pixel's pull does not depend on how many
+    other pixels of its view have depth; confidence: sum(c r) / sum(c), the mean over the pixels with
+    depth (a view with depth on 1 % of its pixels pulls each of them 100x as hard)."""
     min_depth_confidence: float = 0.0
     """Pixels of confidence at or below this carry no depth loss."""
     normal_smoothness_mult: float = 0.0
@@ -508,7 +512,7 @@ class Glob3rSplatfactoModel(SplatfactoModel):
             target, conf = self._depth_target(batch, tuple(outputs["expected_depth"].shape[:2]))
             loss = confidence_weighted_depth_loss(
                 outputs["expected_depth"], target, conf, self.config.min_depth_confidence,
-                kind=self.config.depth_loss_type,
+                kind=self.config.depth_loss_type, normalize=self.config.depth_loss_normalize,
             )
             loss_dict["depth_loss"] = self.depth_loss_weight() * loss
         if self.training and self.config.normal_smoothness_mult > 0:

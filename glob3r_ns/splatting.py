@@ -16,9 +16,9 @@ reference, and the depth losses.
   power < 0 or alpha < 1/255; a pixel stops before the Gaussian that would bring its
   transmittance to 1e-4 or below. Memory is O(pixels per tile x Gaussians per tile) per tile:
   meant for small images (tests, CPU benchmarks), not for full-size training.
-- ``confidence_weighted_depth_loss``: mean of ``confidence * |rendered - target|`` over the pixels
-  with a valid target, normalised by the sum of the confidences (zero-confidence pixels carry no
-  weight at all).
+- ``confidence_weighted_depth_loss``: ``confidence * |rendered - target|`` summed over the pixels
+  with a valid target, divided by the number of pixels of the image (or by the sum of the
+  confidences: the mean error over the supervised pixels); zero-confidence pixels carry no weight.
 - ``normal_smoothness_loss``: edge-aware smoothness of the normals of the rendered depth map.
 
 Conventions (gsplat's): ``viewmats`` (C, 4, 4) world-to-camera, OpenCV axes (x right, y down,
@@ -36,6 +36,7 @@ from torch import Tensor
 
 __all__ = [
     "DepthLossType",
+    "DepthNormalizer",
     "RenderMode",
     "confidence_weighted_depth_loss",
     "log_linear_weight",
@@ -283,6 +284,10 @@ DepthLossType = Literal["absolute", "relative", "inverse"]
 """absolute: |D - D*| (scene units); relative: |D - D*| / D* (unitless); inverse: |1/D - 1/D*|
 (1 / scene units), the form of the official 3DGS depth regularisation (Kerbl et al. 2024)."""
 
+DepthNormalizer = Literal["pixels", "confidence"]
+"""pixels: divide by the image's pixel count (each pixel's pull the same in every view);
+confidence: divide by the sum of the confidences (the mean error over the supervised pixels)."""
+
 
 def confidence_weighted_depth_loss(
     depth: Tensor,
@@ -290,9 +295,14 @@ def confidence_weighted_depth_loss(
     confidence: Tensor,
     min_confidence: float = 0.0,
     kind: DepthLossType = "absolute",
+    normalize: DepthNormalizer = "confidence",
 ) -> Tensor:
-    """sum(c * r) / sum(c) over pixels with target > 0 and c > min_confidence, the residual r by
-    ``kind``:
+    """sum(c * r) / n over pixels with target > 0 and c > min_confidence, the residual r by
+    ``kind``, n by ``normalize``: "confidence" sum(c), the confidence-weighted mean residual (an
+    error measure); "pixels" the number of elements of ``depth`` (a loss whose gradient on a pixel
+    does not depend on how many other pixels of the image have depth: with sum(c), a view where
+    1 % of the pixels have depth would pull each of them 100x as hard as a fully covered view
+    pulls its pixels; nerfstudio's depth losses also average over all rays, masked ones as 0).
 
     - "absolute": r = |depth - target| (scene units);
     - "relative": r = |depth - target| / target (unitless: the same for any scale of the scene,
@@ -302,8 +312,8 @@ def confidence_weighted_depth_loss(
       (almost) nothing give a bounded residual and no gradient instead of an infinite one.
 
     depth, target, confidence: (H, W, 1) (or any equal shape); target 0 = no depth. Returns a
-    scalar (0 with no supervised pixel). Pixels of zero confidence contribute nothing, not even
-    to the normaliser.
+    scalar (0 with no supervised pixel). Pixels of zero confidence contribute nothing, and to
+    "confidence"'s normaliser nothing either.
     """
     if depth.shape != target.shape or target.shape != confidence.shape:
         raise ValueError(
@@ -312,6 +322,8 @@ def confidence_weighted_depth_loss(
         )
     if kind not in ("absolute", "relative", "inverse"):
         raise ValueError(f"Unknown depth loss kind {kind!r}: use absolute, relative or inverse")
+    if normalize not in ("pixels", "confidence"):
+        raise ValueError(f"Unknown depth loss normaliser {normalize!r}: use pixels or confidence")
     weight = confidence * ((target > 0) & (confidence > min_confidence))
     total = weight.sum()
     if total <= 0:
@@ -324,7 +336,7 @@ def confidence_weighted_depth_loss(
         residual = torch.where(weight > 0, (depth - target).abs(), torch.zeros_like(depth))
         if kind == "relative":
             residual = residual / safe_target
-    return (weight * residual).sum() / total
+    return (weight * residual).sum() / (total if normalize == "confidence" else depth.numel())
 
 
 def log_linear_weight(step: int, initial: float, final: float | None, steps: int, start: int = 0) -> float:
