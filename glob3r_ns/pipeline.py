@@ -202,6 +202,12 @@ class PipelineResult:
     averaging rejects), ``observation_outlier_fraction`` (track observations that global
     positioning rejects), ``unconfirmed_view_fraction`` (registered views outside the largest group
     that the pairs agreeing with the final model connect, ``view_graph.agreeing_groups``)."""
+    focal_from_pairs: np.ndarray | None = None
+    """(C,) bool, whether the verified pairs determined each camera's start focal (else it started
+    from the best focal hypothesis around the uninformed prior); None where the intrinsics were
+    not decided (given)."""
+    intrinsics_freed: tuple[str, ...] = ()
+    """What the final refinement left free ('focal', 'distortion'); the rest was held."""
 
     @property
     def mean_reprojection_error(self) -> float:
@@ -783,6 +789,7 @@ def _run_pipeline(images: ImageSet, config: PipelineConfig, progress, executor: 
             )
             ref_config = replace(ref_config, ba=ba)
         inlier_tracks, kept = tracks.subset_with_index(pos.inlier_observations)
+        decision = focal_from_pairs = None
         if images.known_cameras is not None:
             ref = refine(
                 pos.poses, cameras, images.camera_of_image, pos.points[kept], inlier_tracks, ref_config
@@ -808,12 +815,13 @@ def _run_pipeline(images: ImageSet, config: PipelineConfig, progress, executor: 
                 t, k = use.subset_with_index(p.inlier_observations)
                 return p.poses, p.points[k], t
 
+            focal_from_pairs = _focal_from_pairs(images, matches, predictions, cameras)
             ref, decision = select_intrinsics(
                 start,
                 cameras,
                 images.camera_of_image,
                 ref_config,
-                _focal_from_pairs(images, matches, predictions, cameras),
+                focal_from_pairs,
                 config.intrinsics_selection,
                 None if sample is None else partial(start, sampled=True),
                 None if images.focal_priors is None else np.isfinite(images.focal_priors),
@@ -914,6 +922,8 @@ def _run_pipeline(images: ImageSet, config: PipelineConfig, progress, executor: 
         warnings=warnings + list(model_warnings),
         global_frames=None if in_global is None else int(in_global.sum()),
         diagnostics=diagnostics,
+        focal_from_pairs=None if decision is None else np.asarray(focal_from_pairs, dtype=bool),
+        intrinsics_freed=() if decision is None else decision.freed,
     )
 
 

@@ -25,8 +25,11 @@ def test_demo_on_the_embedded_scene(tmp_path):
     assert "Pose error against the known cameras" in res.stdout
     assert "Registered 8 of 8 images" in res.stdout
     # the camera line: one camera, its focal (the demo's is 0.875 * 320 px) and where it came from
-    found = re.search(r"1 camera \((\w+)\): focal ([0-9.]+) px \(original resolution; start: self-calibrated", res.stdout)
+    found = re.search(r"1 camera \((\w+)\): focal ([0-9.]+) px \(original resolution; start:", res.stdout)
     assert found is not None, res.stdout
+    # an orbit: the pairs do not determine the focal, the hypotheses give its start, then it is freed
+    text = " ".join(res.stdout.split())
+    assert "start: the best focal hypothesis (the image pairs do not determine it); then refined" in text, text
     assert abs(float(found.group(2)) / 280.0 - 1) < 0.02, found.group(0)
     assert "ns-train nerfacto --data" in res.stdout
     meta = json.loads((out / "transforms.json").read_text())

@@ -158,6 +158,12 @@ def test_forward_motion_focal_is_recovered_or_held_never_run_away(tmp_path):
     m = pose_metrics(rec.names, rec.poses, gt, focal_pred=rec.cameras.params[rec.camera_of_image, 0])
     assert m.num_registered == m.num_images == 12
     assert m.auc30 > 0.97 and m.rra1 == 1.0, m
+    # the summary says where the focal came from and that it was held, not "self-calibrated"
+    from glob3r_ns.scripts.console import camera_summary
+
+    summary = camera_summary(result)
+    assert "the best focal hypothesis (the image pairs do not determine it)" in summary, summary
+    assert ("then held" in summary) == (abs(f / nearest - 1) < 1e-9), summary
 
 
 def test_decision_sample_takes_whole_tracks_up_to_the_budget():
