@@ -32,7 +32,8 @@ inliers, not on a constant fitted to a set):
    within ``max_focal_spread`` of a value it had before (on a synthetic forward drive it drifts
    8 % per pass, one way; on ``kitti_short_straight``, whose slight turns fix it, it lands on the
    true focal at 1024 px, and at 512 px it circles it: from the prior 614 px, 2.1x the truth
-   295.5 px, through 226.3 -> 292.5 -> 285.4 -> 294.8 -> 285.8 px).
+   295.3 px, through 226.3 -> 292.5 -> 285.4 -> 294.8 px, where it is back within 2 % of 292.5).
+   The fit kept is the one at the value the focal returned to (at a fixed point, the first).
 
 ``image_problems`` re-checks every registered image after refinement (enough inlier observations,
 a well-conditioned pose) so that an image whose observations were all removed as outliers is
@@ -412,21 +413,23 @@ def select_intrinsics(
             # rotations), and where each placement moves it by a little more than the tolerance
             # it circles its fixed point: it returns to a value it had before, which a drift never
             # does. So the passes go on until the focal comes back within ``max_focal_spread`` of
-            # any earlier pass's (the last pass's included: a fixed point)
-            path = [ref.cameras.params[:, 0].copy()]
-            spread = np.inf
+            # any earlier pass's (the last pass's included: a fixed point); the fit kept is the
+            # one at the value it returned to
+            fits, spread = [ref], np.inf
             for _ in range(config.max_focal_passes):
-                again = replace(ref.cameras, params=np.array(ref.cameras.params))
+                again = replace(fits[-1].cameras, params=np.array(fits[-1].cameras.params))
                 p2, X2, t2 = decide(again)
                 other = refine(p2, again, camera_of_image, X2, t2, cfg) if p2.registered.sum() >= 2 else None
                 if other is None or camera_problems(other.cameras, config):
                     break
-                ref = other
-                f = ref.cameras.params[:, 0]
-                spread = min(float(np.max(np.abs(np.log(f / g))[~from_pairs])) for g in path)
-                path.append(f.copy())
+                f = other.cameras.params[:, 0]
+                gaps = [float(np.max(np.abs(np.log(f / g.cameras.params[:, 0]))[~from_pairs])) for g in fits]
+                fits.append(other)
+                spread = min(gaps)
                 if spread <= config.max_focal_spread:
+                    ref = fits[int(np.argmin(gaps))]
                     break
+            path = [g.cameras.params[:, 0] for g in fits]
             if not spread <= config.max_focal_spread:
                 reasons.append(
                     f"{name} fit rejected: the focal is not determined (from {cams.params[0, 0]:.1f} px, "
