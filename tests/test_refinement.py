@@ -61,13 +61,12 @@ def test_refine_removes_injected_outliers():
     assert np.median(err) < 1e-3 and err.max() < 1e-2
 
 
-def test_refine_drops_points_with_small_triangulation_angle():
-    sc = make_scene(8, 30, noise_px=0.3, seed=24)
-    # a far point seen by two neighbouring cameras: tiny triangulation angle
-    far = sc.poses.centers[0] + 1e4 * sc.poses.R[0][2]
+def _with_point_seen_by_0_and_1(sc, seen_at: np.ndarray, placed_at: np.ndarray) -> tuple[np.ndarray, Tracks]:
+    """The scene's points and tracks plus one point at ``placed_at`` observed by cameras 0 and 1
+    at the pixels where ``seen_at`` projects (pinhole)."""
     uv = []
     for i in (0, 1):
-        xc = sc.poses.R[i] @ far + sc.poses.t[i]
+        xc = sc.poses.R[i] @ seen_at + sc.poses.t[i]
         uv.append(sc.cameras.params[0, :2] * xc[:2] / xc[2] + sc.cameras.params[0, 2:4])
     tr = sc.tracks
     tracks = Tracks(
@@ -77,7 +76,15 @@ def test_refine_drops_points_with_small_triangulation_angle():
         np.r_[tr.confidence, [1.0, 1.0]],
         tr.num_points + 1,
     )
-    points = np.r_[sc.points, far[None]]
+    return np.r_[sc.points, placed_at[None]], tracks
+
+
+def test_refine_drops_points_with_small_triangulation_angle():
+    sc = make_scene(8, 30, noise_px=0.3, seed=24)
+    tr = sc.tracks
+    # a far point seen by two neighbouring cameras: tiny triangulation angle
+    far = sc.poses.centers[0] + 1e4 * sc.poses.R[0][2]
+    points, tracks = _with_point_seen_by_0_and_1(sc, far, far)
     res = refine(sc.poses, sc.cameras, sc.camera_of_image, points, tracks, RefineConfig(max_error_px=(4.0,)))
     assert tr.num_points not in res.point_index
     assert res.tracks.num_points == tr.num_points
@@ -94,19 +101,8 @@ def test_refine_drops_points_behind_their_cameras(rounds):
     d = sc.poses.R[0][2] + sc.poses.R[1][2]
     d /= np.linalg.norm(d)
     front, behind = sc.poses.centers[0] + 1e6 * d, sc.poses.centers[0] - 1e6 * d
-    uv = []
-    for i in (0, 1):
-        xc = sc.poses.R[i] @ front + sc.poses.t[i]
-        uv.append(sc.cameras.params[0, :2] * xc[:2] / xc[2] + sc.cameras.params[0, 2:4])
     tr = sc.tracks
-    tracks = Tracks(
-        np.r_[tr.image_ids, [0, 1]],
-        np.r_[tr.point_ids, [tr.num_points, tr.num_points]],
-        np.r_[tr.uv, np.array(uv)],
-        np.r_[tr.confidence, [1.0, 1.0]],
-        tr.num_points + 1,
-    )
-    points = np.r_[sc.points, behind[None]]
+    points, tracks = _with_point_seen_by_0_and_1(sc, front, behind)
     assert not in_front(sc.poses, points, tracks)[-2:].any()
     cfg = RefineConfig(max_error_px=rounds, min_triangulation_angle_deg=0.0)
     res = refine(sc.poses, sc.cameras, sc.camera_of_image, points, tracks, cfg)
