@@ -263,30 +263,19 @@ def main() -> None:
         from glob3r_ns.configs.method_configs import glob3r_depth_nerfacto
 
         args.nerf_depth_mult = glob3r_depth_nerfacto.config.pipeline.model.depth_loss_mult
-    if args.splat_depth_mult is None:
-        from glob3r_ns.configs.splatfacto import Glob3rSplatfactoModelConfig
+    from glob3r_ns.configs.splatfacto import Glob3rSplatfactoModelConfig
 
-        args.splat_depth_mult = Glob3rSplatfactoModelConfig().depth_loss_mult
+    model = Glob3rSplatfactoModelConfig()  # the method's own settings where no flag is given
+    for arg, name in (("splat_depth_mult", "depth_loss_mult"), ("splat_depth_type", "depth_loss_type"),
+                      ("splat_depth_start", "depth_loss_start_step"), ("splat_depth_normalize", "depth_loss_normalize")):
+        if getattr(args, arg) is None:
+            setattr(args, arg, getattr(model, name))
     if args.splat_depth_final is None:
-        from glob3r_ns.configs.splatfacto import Glob3rSplatfactoModelConfig
-
-        args.splat_depth_final = Glob3rSplatfactoModelConfig().depth_loss_mult_final
+        args.splat_depth_final = model.depth_loss_mult_final
     elif args.splat_depth_final.lower() == "none":
         args.splat_depth_final = None
     else:
         args.splat_depth_final = float(args.splat_depth_final)
-    if args.splat_depth_type is None:
-        from glob3r_ns.configs.splatfacto import Glob3rSplatfactoModelConfig
-
-        args.splat_depth_type = Glob3rSplatfactoModelConfig().depth_loss_type
-    if args.splat_depth_start is None:
-        from glob3r_ns.configs.splatfacto import Glob3rSplatfactoModelConfig
-
-        args.splat_depth_start = Glob3rSplatfactoModelConfig().depth_loss_start_step
-    if args.splat_depth_normalize is None:
-        from glob3r_ns.configs.splatfacto import Glob3rSplatfactoModelConfig
-
-        args.splat_depth_normalize = Glob3rSplatfactoModelConfig().depth_loss_normalize
     rows: dict[str, dict[str, list]] = {}
     with tempfile.TemporaryDirectory(prefix="bench_train_depth_") as tmp:
         for out in args.data:

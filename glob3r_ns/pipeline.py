@@ -922,7 +922,7 @@ def _run_pipeline(images: ImageSet, config: PipelineConfig, progress, executor: 
         warnings=warnings + list(model_warnings),
         global_frames=None if in_global is None else int(in_global.sum()),
         diagnostics=diagnostics,
-        focal_from_pairs=None if decision is None else np.asarray(focal_from_pairs, dtype=bool),
+        focal_from_pairs=focal_from_pairs,
         intrinsics_freed=() if decision is None else decision.freed,
     )
 

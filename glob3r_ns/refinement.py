@@ -3,16 +3,16 @@
 Each round: bundle adjustment; drop observations whose reprojection error exceeds the round's
 threshold or whose point lies behind their camera (a point far out along its rays projects to
 the same pixel from behind, so the reprojection error alone does not see it; COLMAP's error of
-such an observation is infinite); drop points left with fewer than two observations or whose largest triangulation
-angle is too small (depth along the ray is then unconstrained); re-triangulate the points that
-lost observations linearly from the rest with the refined poses and intrinsics (the others are
-kept at their adjusted positions). A final bundle adjustment follows the last round; observations
-it leaves behind their camera are dropped after it, with the points that are then seen once or
-under too small an angle. The
-adjustments before filtering only need to be close enough to classify outliers, so they run
-with a looser stopping rule; an adjustment is skipped (the previous result reused) when the
-filtering before it removed nothing and the previous adjustment converged. Every step returns
-new values (``Tracks.subset``); inputs are not modified.
+such an observation is infinite); drop points left with fewer than two observations or whose
+largest triangulation angle is too small (depth along the ray is then unconstrained);
+re-triangulate the points that lost observations linearly from the rest with the refined poses
+and intrinsics (the others are kept at their adjusted positions). A final bundle adjustment
+follows the last round; observations it leaves behind their camera are dropped after it, with the
+points that are then seen once or under too small an angle. The adjustments before filtering
+only need to be close enough to classify outliers, so they run with a looser stopping rule; an
+adjustment is skipped (the previous result reused) when the filtering before it removed nothing
+and the previous adjustment converged. Every step returns new values (``Tracks.subset``); inputs
+are not modified.
 """
 
 from __future__ import annotations
@@ -211,7 +211,6 @@ def in_front(poses: Poses, points: np.ndarray, tracks: Tracks) -> np.ndarray:
     R, t = poses.R[tracks.image_ids], poses.t[tracks.image_ids]
     z = np.einsum("oj,oj->o", R[:, 2], points[tracks.point_ids]) + t[:, 2]
     return z > 0
-
 
 
 def reprojection_errors(poses, cameras, camera_of_image, points, tracks, ba: BAConfig) -> np.ndarray:

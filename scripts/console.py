@@ -69,13 +69,13 @@ def camera_summary(result) -> str:
         source = f"EXIF for {int(np.isfinite(images.focal_priors[used]).sum())} of {len(focals)}, else the image pairs"
     else:
         source = "self-calibrated from the image pairs"
-    from_pairs = getattr(result, "focal_from_pairs", None)
-    if images.known_cameras is None and from_pairs is not None and not from_pairs[used].all():
-        # the pairs' F did not pin the focal down (forward motion, orbits): it started from the best
-        # of the focal hypotheses around 1.2 x the longer side
-        source = ("the best focal hypothesis (the image pairs do not determine it)" if not from_pairs[used].any()
-                  else source + ", else the best focal hypothesis")
     if images.known_cameras is None:
+        from_pairs = getattr(result, "focal_from_pairs", None)
+        if from_pairs is not None and not from_pairs[used].all():
+            # the pairs' F did not pin the focal down (forward motion, orbits): it started from the
+            # best of the focal hypotheses around 1.2 x the longer side
+            source = ("the best focal hypothesis (the image pairs do not determine it)" if not from_pairs[used].any()
+                      else source + ", else the best focal hypothesis")
         freed = getattr(result, "intrinsics_freed", ())
         source += "; then " + ("refined" if "focal" in freed else "held: the data do not determine it")
     span = f"{focals[0]:.1f} px" if len(focals) == 1 else f"{min(focals):.1f}-{max(focals):.1f} px"
