@@ -27,6 +27,15 @@ inliers, not on a constant fitted to a set):
    parameter the data determine explains more observations when freed, one they do not lets the
    adjustment trade it for structure and loses inliers. When the fully free camera is implausible,
    the focal alone is freed (distortion held at its prior) before falling back to the held fit.
+   The distortion must also be determined (``distortion_criterion``, ``distortion_statistic``):
+   held at its prior with the rest adjusted again, the fit's cost must rise by more than BIC's
+   penalty (ln of the number of residuals per distortion parameter, in residual variances), else
+   the focal alone is freed. A spurious k1 trades against the focal over a narrow field of view:
+   ``dtu_scan65`` (undistorted images) frees k1 = 0.028 by inliers alone, with a focal 0.37 % off;
+   held by BIC (statistic 4.3 against 9.7) the focal is 0.01 % off. Correlated localisation errors
+   inflate the statistic (a synthetic pinhole scene: 3.6 on all tracks, 19.5 on a sample of 43 %
+   of them; nerf_synthetic_lego 18.7), so the test is made on all tracks and holds only a
+   distortion the data clearly leave undetermined.
    From an uninformed prior the freed focal must also be a fixed point: placing the cameras again
    with it and adjusting once more, repeated up to ``max_focal_passes`` times, must bring it back
    within ``max_focal_spread`` of a value it had before (on a synthetic forward drive it drifts
@@ -60,6 +69,7 @@ __all__ = [
     "corner_radius",
     "decision_sample",
     "distortion_problem",
+    "distortion_statistic",
     "image_problems",
     "select_intrinsics",
 ]
@@ -85,6 +95,12 @@ class IntrinsicsConfig:
     dtu_scan65), with one or two placements fewer. "all": every factor."""
     free_inlier_tolerance: float = 0.02
     """The free fit is taken when it keeps at least (1 - this) of the held fit's inlier observations."""
+    distortion_criterion: Literal["bic", "inliers"] = "bic"
+    """When a fit frees the distortion beside the focal, "bic" also asks the data to determine it:
+    the fit's cost must rise by more than the Bayesian information criterion's penalty (ln of the
+    number of residuals per distortion parameter, in units of the fit's residual variance) when the
+    distortion is put back at its prior and the rest adjusted again (``distortion_statistic``);
+    otherwise the focal alone is freed. "inliers": the inlier test alone."""
     max_focal_spread: float = 0.02
     """When the prior focal is an uninformed hypothesis, the focal is freed only if placing the
     cameras again with the freed focal and adjusting once more moves it by less than this
@@ -130,13 +146,16 @@ class IntrinsicsDecision:
 
     prior_focal: (C,) focal the held fit used; freed: names of the parameters left free
     ('focal', 'distortion'); kept: inlier observations of each fit tried (name -> count);
-    reasons: one line per rejected fit.
+    reasons: one line per rejected fit (a sign that the capture is weak: the pipeline warns);
+    notes: one line per fit not taken because a simpler one explains the data as well (the
+    distortion held by ``distortion_criterion``: normal for an undistorted camera).
     """
 
     prior_focal: np.ndarray
     freed: tuple[str, ...]
     kept: dict[str, int]
     reasons: tuple[str, ...]
+    notes: tuple[str, ...] = ()
 
 
 def corner_radius(params: np.ndarray, size: np.ndarray) -> float:
@@ -260,6 +279,54 @@ def image_problems(
     return out
 
 
+def distortion_statistic(
+    ref: RefineResult, prior: Cameras, camera_of_image: np.ndarray, ba: BAConfig
+) -> tuple[float, float]:
+    """(statistic, penalty): does the data determine the distortion that ``ref`` freed?
+
+    ref: a refinement whose bundle adjustment ``ba`` freed the focal and the distortion; prior: the
+    cameras it started from (their distortion is the value held). Two adjustments of ``ref``'s
+    kept observations, started from ``ref``: ``ba`` as it is (cost C1, n residuals), and with the
+    distortion put back at the prior's and held (C0). Statistic: ``n (C0 - C1) / C1``, the cost
+    increase in units of the residual variance (the likelihood-ratio statistic for Gaussian noise);
+    penalty: BIC's ``k ln n`` for the k distortion variables of all cameras. The data determine
+    the distortion when statistic > penalty. A held adjustment that does not reach a finite cost
+    gives an infinite statistic (the distortion is then kept free, as without the test).
+    """
+    from glob3r_ns.bundle_adjustment import bundle_adjust, free_intrinsics
+
+    poses, points, tracks = ref.poses, ref.points, ref.tracks
+    only_distortion = replace(ba, refine_focal=False, refine_principal_point=False, refine_distortion=True)
+    used = np.unique(np.asarray(camera_of_image)[tracks.image_ids[poses.registered[tracks.image_ids]]])
+    k = free_intrinsics(ref.cameras.model, only_distortion).shape[0] * used.size
+    if k == 0:  # a model without distortion: nothing to test
+        return np.inf, 0.0
+    free = bundle_adjust(poses, ref.cameras, camera_of_image, points, tracks, ba)
+    held_cams = replace(ref.cameras, params=np.array(free.cameras.params))
+    held_cams.params[:, 4:] = prior.params[:, 4:]
+    held = bundle_adjust(
+        free.poses, held_cams, camera_of_image, free.points, tracks, replace(ba, refine_distortion=False)
+    )
+    n = 2 * int(np.isfinite(free.residuals).all(1).sum())
+    if not (np.isfinite(held.final_cost) and free.final_cost > 0 and n > 0):
+        return np.inf, k * np.log(max(n, 2))
+    return float(n * (held.final_cost - free.final_cost) / free.final_cost), float(k * np.log(n))
+
+
+def _distortion_not_determined(ref: RefineResult, prior: Cameras, camera_of_image: np.ndarray, ba: BAConfig):
+    """None when the data determine the distortion ``ref`` freed (``distortion_statistic``), else
+    a line saying they do not."""
+    stat, penalty = distortion_statistic(ref, prior, camera_of_image, ba)
+    if stat > penalty:
+        log.info("distortion determined: held, the cost rises by %.1f residual variances (BIC penalty %.1f)",
+                 stat, penalty)
+        return None
+    return (
+        f"the data do not determine its distortion (held at the prior, the cost rises by {stat:.1f} residual "
+        f"variances, no more than the BIC penalty {penalty:.1f})"
+    )
+
+
 def _held(ba: BAConfig) -> BAConfig:
     return replace(ba, refine_focal=False, refine_principal_point=False, refine_distortion=False)
 
@@ -345,11 +412,15 @@ def select_intrinsics(
     refine_config: the refinement's options with everything the caller wants free, free.
     Returns the chosen refinement and the decision.
     """
+    if config.distortion_criterion not in ("bic", "inliers"):
+        raise ValueError(f"unknown distortion_criterion {config.distortion_criterion!r}; use 'bic' or 'inliers'")
     decide = start if start_sample is None else start_sample
     threshold = float(refine_config.max_error_px[-1]) if refine_config.max_error_px else np.inf
     held_config = replace(refine_config, ba=_held(refine_config.ba))
     kept: dict[str, int] = {}
     reasons: list[str] = []
+    notes: list[str] = []
+    bic = config.distortion_criterion == "bic"
     best: tuple[int, Cameras, RefineResult, tuple] | None = None
     from_pairs = np.broadcast_to(np.asarray(focal_from_pairs, dtype=bool), (cameras.num_cameras,))
     known = from_pairs | (False if informed_prior is None else np.asarray(informed_prior, dtype=bool))
@@ -405,6 +476,13 @@ def select_intrinsics(
         if n < (1.0 - config.free_inlier_tolerance) * n_held:
             reasons.append(f"{name} fit rejected: {n} inlier observations against {n_held} held")
             continue
+        # on a sample the test waits for the refinement on all tracks (below): it is a test of all
+        # the observations, and a sample's statistic is not that statistic scaled
+        if bic and start_sample is None and cfg.ba.refine_distortion and cfg.ba.refine_focal:
+            note = _distortion_not_determined(ref, cams, camera_of_image, cfg.ba)
+            if note is not None:
+                notes.append(f"{name} fit not taken: {note}")
+                continue
         if cfg.ba.refine_focal and not from_pairs.all():
             # an uninformed prior: the focal is determined when it is a fixed point of placing the
             # cameras with it and adjusting again; along a flat direction (forward motion) the
@@ -462,15 +540,22 @@ def select_intrinsics(
         if problems:
             reasons.append("the chosen fit on all tracks rejected: " + "; ".join(problems))
             chosen, freed = refine(poses, cams, camera_of_image, points, tracks, held_config), ()
+        elif bic and "distortion" in freed and "focal" in freed:
+            note = _distortion_not_determined(chosen, cams, camera_of_image, chosen_config.ba)
+            focal_config = replace(chosen_config, ba=replace(chosen_config.ba, refine_distortion=False))
+            other = None if note is None else refine(poses, cams, camera_of_image, points, tracks, focal_config)
+            if other is not None and not camera_problems(other.cameras, config):
+                notes.append(f"the free fit on all tracks not taken: {note}")
+                chosen, chosen_config, freed = other, focal_config, ("focal",)
         kept["all tracks"] = _kept(chosen, threshold)
-    decision = IntrinsicsDecision(cams.params[:, 0].copy(), freed, kept, tuple(reasons))
+    decision = IntrinsicsDecision(cams.params[:, 0].copy(), freed, kept, tuple(reasons), tuple(notes))
     log.info(
         "intrinsics: prior focal %s px, freed %s; inlier observations %s%s%s",
         np.round(decision.prior_focal, 1).tolist(),
         list(freed) or "nothing",
         "(decided on a sample of the tracks) " if start_sample is not None else "",
         kept,
-        "".join(f"; {r}" for r in reasons),
+        "".join(f"; {r}" for r in reasons + notes),
     )
     return chosen, decision
 

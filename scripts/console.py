@@ -78,6 +78,8 @@ def camera_summary(result) -> str:
                       else source + ", else the best focal hypothesis")
         freed = getattr(result, "intrinsics_freed", ())
         source += "; then " + ("refined" if "focal" in freed else "held: the data do not determine it")
+        if "focal" in freed and "distortion" not in freed and rec.cameras.model.value not in ("SIMPLE_PINHOLE", "PINHOLE"):
+            source += ", the distortion held: the data do not determine it"
     span = f"{focals[0]:.1f} px" if len(focals) == 1 else f"{min(focals):.1f}-{max(focals):.1f} px"
     k1 = rec.cameras.params[used, 4]  # (C, 8) OpenCV layout: k1 is 0 for a model without it
     return (

@@ -199,7 +199,11 @@ def test_intrinsics_decided_on_a_sample_match_the_decision_on_all_tracks(tmp_pat
         caplog.clear()
         with caplog.at_level(logging.INFO, logger="glob3r_ns.intrinsics"):
             rec = reconstruct(tmp_path / "images", None, cfg).reconstruction
-        line = [r.getMessage() for r in caplog.records if r.getMessage().startswith("intrinsics:")]
+        line = [
+            r.getMessage()
+            for r in caplog.records
+            if r.name == "glob3r_ns.intrinsics" and r.getMessage().startswith("intrinsics:")
+        ]
         assert len(line) == 1
         out[budget] = (rec, line[0])
         m = pose_metrics(rec.names, rec.poses, gt, focal_pred=rec.cameras.params[rec.camera_of_image, 0])
@@ -327,3 +331,33 @@ def test_kitti_at_half_resolution_frees_the_focal_that_circles_its_fixed_point(c
     gt = load_ground_truth(KITTI / "transforms.json")
     m = pose_metrics(rec.names, rec.poses, gt, focal_pred=rec.cameras.params[rec.camera_of_image, 0] / result.images.scales)
     assert m.num_registered == 51 and m.auc30 > 0.95, m
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_distortion_is_freed_only_where_the_data_determine_it(seed):
+    """BIC on the distortion (``distortion_criterion``): on a scene of an undistorted camera the
+    fit with k1 held at 0 costs less than BIC's penalty more than the free fit (the statistic is
+    about chi-square with one degree of freedom: above ln n ~ 9 in 0.3 % of draws), so the focal
+    alone is freed and recovered; with a true k1 of 0.03 the statistic is far above the penalty,
+    k1 is freed and recovered. The inlier test alone ("inliers") frees k1 in both."""
+    from glob3r_ns.intrinsics import distortion_statistic, select_intrinsics
+
+    config = RefineConfig()
+    for k1, freed in ((0.0, ("focal",)), (0.03, ("focal", "distortion"))):
+        sc = make_scene(12, 60, noise_px=0.5, k1=k1, seed=seed)
+        poses, cams, X = perturb(sc, seed=seed + 10)  # focal 2 % off, k1 at 0
+        start = lambda c, p=poses, X=X, t=sc.tracks: (p, X, t)
+        ref, decision = select_intrinsics(start, cams, sc.camera_of_image, config, True)
+        assert decision.freed == freed, decision.reasons
+        assert abs(ref.cameras.params[0, 0] / sc.cameras.params[0, 0] - 1) < 0.005
+        assert abs(ref.cameras.params[0, 4] - k1) < 0.005
+        free = refine(poses, cams, sc.camera_of_image, X, sc.tracks, config)
+        stat, penalty = distortion_statistic(free, cams, sc.camera_of_image, config.ba)
+        assert penalty == pytest.approx(np.log(2 * free.tracks.num_observations), rel=1e-6)
+        assert (stat > penalty) == (k1 > 0), (stat, penalty)
+        if k1 > 0:
+            assert stat > 10 * penalty
+        _, plain = select_intrinsics(
+            start, cams, sc.camera_of_image, config, True, IntrinsicsConfig(distortion_criterion="inliers")
+        )
+        assert plain.freed == ("focal", "distortion")
