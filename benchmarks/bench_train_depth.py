@@ -182,6 +182,7 @@ def _splat_depth_setting(args) -> str:
     """The depth loss of the runs with one, e.g. "inverse, weight 1.0 -> 0.01 (log-linear over 300 steps)"."""
     start = f", off before step {args.splat_depth_start}" if args.splat_depth_start > 0 else ""
     start += f", normalised by {args.splat_depth_normalize}"
+    start += "" if args.splat_depth_densifies else ", in its own pass (densification on the colour alone)"
     if args.splat_depth_final is None:
         return f"{args.splat_depth_type}, weight {args.splat_depth_mult} (constant){start}"
     return (f"{args.splat_depth_type}, weight {args.splat_depth_mult} -> {args.splat_depth_final} "
@@ -204,6 +205,7 @@ def run_splatfacto(split_json: Path, args, seed: int) -> dict[str, float]:
         cfg.pipeline.model.depth_loss_mult_final = args.splat_depth_final if depth else None
         cfg.pipeline.model.depth_loss_start_step = args.splat_depth_start
         cfg.pipeline.model.depth_loss_normalize = args.splat_depth_normalize
+        cfg.pipeline.model.depth_loss_densifies = args.splat_depth_densifies
         if init is not None:
             cfg.pipeline.datamanager.dataparser.init_points = init
         init = cfg.pipeline.datamanager.dataparser.init_points
@@ -241,6 +243,9 @@ def main() -> None:
                         help="glob3r-splatfacto's depth_loss_start_step (no depth loss before it; default: the method's)")
     parser.add_argument("--splat-depth-normalize", choices=["pixels", "confidence"], default=None,
                         help="glob3r-splatfacto's depth_loss_normalize (default: the method's)")
+    parser.add_argument("--splat-depth-densifies", choices=["yes", "no"], default=None,
+                        help="glob3r-splatfacto's depth_loss_densifies: the depth loss's gradient enters "
+                             "densification (yes) or the depth is rendered in a pass of its own (no); default: the method's")
     parser.add_argument("--max-points", type=int, default=3000, help="seed points kept (both sides)")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--units-only", action="store_true",
@@ -270,6 +275,10 @@ def main() -> None:
                       ("splat_depth_start", "depth_loss_start_step"), ("splat_depth_normalize", "depth_loss_normalize")):
         if getattr(args, arg) is None:
             setattr(args, arg, getattr(model, name))
+    if args.splat_depth_densifies is None:
+        args.splat_depth_densifies = model.depth_loss_densifies
+    else:
+        args.splat_depth_densifies = args.splat_depth_densifies == "yes"
     if args.splat_depth_final is None:
         args.splat_depth_final = model.depth_loss_mult_final
     elif args.splat_depth_final.lower() == "none":

@@ -13,6 +13,9 @@ splatfacto's own config, copied at registration):
   ``depth_loss_decay_steps`` (that regularisation's schedule), ``depth_loss_start_step`` turns it
   on only from that step (README: what each measured). Optional edge-aware smoothness of the
   normals of the rendered depth (``normal_smoothness_mult``, 0 by default).
+  ``depth_loss_densifies`` False renders the expected depth in a pass of its own: splatfacto's
+  densification reads the 2D-mean gradient of the colour pass, so it then follows the colour loss
+  alone while the depth terms' gradient still reaches every parameter (two rasterisations a step).
 - **Initialisation from the dense points**: ``OUT/dense_pc.ply`` when it exists (the MVS
   output, in the coordinates of ``sparse_pc.ply``) plus the points of ``sparse_pc.ply`` that lie
   far from every dense point (``far_from``: the regions where the dense depth has no confident
@@ -360,6 +363,13 @@ class Glob3rSplatfactoModelConfig(SplatfactoModelConfig):
     depth (a view with depth on 1 % of its pixels pulls each of them 100x as hard)."""
     min_depth_confidence: float = 0.0
     """Pixels of confidence at or below this carry no depth loss."""
+    depth_loss_densifies: bool = True
+    """Whether the depth terms' gradient enters densification. Splatfacto splits and clones the
+    Gaussians whose 2D means gathered a large gradient; rendered in the colour's pass (True), the
+    expected depth adds its gradient to that statistic, so the depth loss also decides where
+    Gaussians are added. False renders the expected depth in a pass of its own, whose 2D means
+    densification does not read: its gradient still reaches every parameter, densification follows
+    the colour loss alone, and each training step rasterises twice."""
     normal_smoothness_mult: float = 0.0
     """Weight of the edge-aware smoothness of the rendered depth's normals (0 = off)."""
     rasterizer: Literal["auto", "cuda", "reference"] = "auto"
@@ -450,22 +460,33 @@ class Glob3rSplatfactoModel(SplatfactoModel):
                 logger.warning("The reference rasteriser has no absgrad: densification uses the plain 2D gradient")
                 self._warned_absgrad = True
             self.strategy.absgrad = False
+        means, quats = sel(self.means), sel(self.quats)
+        scales, opacities = torch.exp(sel(self.scales)), torch.sigmoid(sel(self.opacities)).squeeze(-1)
+        own_pass = self.training and wants_depth and not self.config.depth_loss_densifies
         render, alpha, self.info = rasterize(
-            sel(self.means),
-            sel(self.quats),
-            torch.exp(sel(self.scales)),
-            torch.sigmoid(sel(self.opacities)).squeeze(-1),
+            means,
+            quats,
+            scales,
+            opacities,
             colors,
             viewmat,
             K,
             W,
             H,
             sh_degree=sh_degree,
-            render_mode=render_mode,
+            render_mode="RGB" if own_pass else render_mode,
             rasterize_mode=self.config.rasterize_mode,
             absgrad=self.strategy.absgrad,
             backend=backend,
         )
+        if own_pass:
+            # the expected depth from a pass of its own: densification reads the 2D means of
+            # ``self.info`` (the colour pass) only (its colours are unused in "ED" mode)
+            depth, _, _ = rasterize(
+                means, quats, scales, opacities, torch.zeros_like(means), viewmat, K, W, H,
+                render_mode="ED", rasterize_mode=self.config.rasterize_mode, backend=backend,
+            )
+            render = torch.cat([render, depth], -1)
         if self.training:
             self.strategy.step_pre_backward(self.gauss_params, self.optimizers, self.strategy_state, self.step, self.info)
         background = self._get_background_color()

@@ -541,6 +541,8 @@ def select_intrinsics(
             reasons.append("the chosen fit on all tracks rejected: " + "; ".join(problems))
             chosen, freed = refine(poses, cams, camera_of_image, points, tracks, held_config), ()
         elif bic and "distortion" in freed and "focal" in freed:
+            # the distortion test on all tracks; where it holds the distortion, the focal alone is
+            # refined from the same start (the focal passed the sample's checks with it free)
             note = _distortion_not_determined(chosen, cams, camera_of_image, chosen_config.ba)
             focal_config = replace(chosen_config, ba=replace(chosen_config.ba, refine_distortion=False))
             other = None if note is None else refine(poses, cams, camera_of_image, points, tracks, focal_config)

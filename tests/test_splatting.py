@@ -349,6 +349,39 @@ def test_decaying_depth_weight_is_applied_at_each_step(synthetic_out):
     assert weights == pytest.approx([0.01 ** (k / 5) for k in range(5)], rel=1e-4)
 
 
+@pytest.mark.parametrize("densifies", [True, False])
+def test_depth_loss_in_its_own_pass_leaves_densification_to_the_colour(synthetic_out, densifies):
+    """``depth_loss_densifies``: in the colour's pass (True) the depth loss adds to the 2D-mean
+    gradient that densification reads; in a pass of its own (False) that gradient is the colour
+    loss's alone, while the depth loss still moves the Gaussians (its gradient reaches the means)."""
+    from glob3r_ns.evaluation.splat import splatfacto_config, train_splatfacto
+
+    out, _ = synthetic_out
+    cfg = splatfacto_config(out, depth_loss_mult=1.0, steps=1, max_init_points=200, sh_degree=0)
+    cfg.pipeline.model.depth_loss_densifies = densifies
+    pipeline = train_splatfacto(cfg).pipeline
+    model = pipeline.model
+    model.train()
+    camera, batch = pipeline.datamanager.next_train(1)
+
+    def grads(with_depth: bool):
+        for p in model.parameters():
+            p.grad = None
+        losses = model.get_loss_dict(model.get_outputs(camera), batch)
+        assert losses["depth_loss"] > 0
+        sum(v for k, v in losses.items() if with_depth or k != "depth_loss").backward()
+        return model.info["means2d"].grad.clone(), model.means.grad.clone()
+
+    (g2d_all, g3d_all), (g2d_colour, g3d_colour) = grads(True), grads(False)
+    assert float(g2d_colour.abs().sum()) > 0
+    moved = float((g3d_all - g3d_colour).abs().max())
+    assert moved > 1e-3 * float(g3d_colour.abs().max())  # the depth loss reaches the means either way
+    if densifies:
+        assert not torch.allclose(g2d_all, g2d_colour)
+    else:
+        torch.testing.assert_close(g2d_all, g2d_colour)
+
+
 def test_voxel_subsample_keeps_sparse_regions_that_a_random_subset_drops():
     from glob3r_ns.configs.splatfacto import voxel_subsample
 
