@@ -83,3 +83,28 @@ def test_closed_pipe_is_quiet():
     stderr = proc.stderr.read().decode()
     assert proc.wait(timeout=60) == 0
     assert "Traceback" not in stderr and "BrokenPipe" not in stderr
+
+
+def test_camera_line_says_when_the_distortion_was_held():
+    """The summary's camera line: a focal refined with the distortion held (BIC, an undistorted
+    camera) says so; with both freed, or for a model without distortion, it does not."""
+    from types import SimpleNamespace
+
+    import numpy as np
+    from glob3r_ns.scripts.console import camera_summary
+
+    from glob3r_ns.types import CameraModel, Cameras, Poses
+
+    def line(freed, model=CameraModel.SIMPLE_RADIAL):
+        cams = Cameras(np.array([[500.0, 500.0, 320, 240, 0.0, 0, 0, 0]]), np.array([[640, 480]]), model)
+        poses = Poses(np.tile(np.eye(3), (3, 1, 1)), np.zeros((3, 3)), np.ones(3, bool))
+        rec = SimpleNamespace(cameras=cams, camera_of_image=np.zeros(3, int), poses=poses)
+        images = SimpleNamespace(scales=np.ones(3), camera_of_image=np.zeros(3, int), known_cameras=None, focal_priors=None)
+        return camera_summary(
+            SimpleNamespace(reconstruction=rec, images=images, focal_from_pairs=np.ones(1, bool), intrinsics_freed=freed)
+        )
+
+    assert "then refined, the distortion held: the data do not determine it" in line(("focal",))
+    assert "distortion held" not in line(("focal", "distortion"))
+    assert "distortion held" not in line(("focal",), CameraModel.SIMPLE_PINHOLE)
+    assert "held: the data do not determine it" in line(()) and "distortion held" not in line(())
