@@ -544,11 +544,12 @@ def select_intrinsics(
             # the distortion test on all tracks; where it holds the distortion, the focal alone is
             # refined from the same start (the focal passed the sample's checks with it free)
             note = _distortion_not_determined(chosen, cams, camera_of_image, chosen_config.ba)
-            focal_config = replace(chosen_config, ba=replace(chosen_config.ba, refine_distortion=False))
-            other = None if note is None else refine(poses, cams, camera_of_image, points, tracks, focal_config)
-            if other is not None and not camera_problems(other.cameras, config):
-                notes.append(f"the free fit on all tracks not taken: {note}")
-                chosen, chosen_config, freed = other, focal_config, ("focal",)
+            if note is not None:
+                focal_config = replace(chosen_config, ba=replace(chosen_config.ba, refine_distortion=False))
+                other = refine(poses, cams, camera_of_image, points, tracks, focal_config)
+                if not camera_problems(other.cameras, config):
+                    notes.append(f"the free fit on all tracks not taken: {note}")
+                    chosen, chosen_config, freed = other, focal_config, ("focal",)
         kept["all tracks"] = _kept(chosen, threshold)
     decision = IntrinsicsDecision(cams.params[:, 0].copy(), freed, kept, tuple(reasons), tuple(notes))
     log.info(
