@@ -330,8 +330,11 @@ def calibrate_across_cameras(
                 if c in col:
                     pattern[row, col[c]] = 1
         sw = np.sqrt(w[sel] / w[sel].sum())
+        # one camera: a dense Jacobian (SciPy's sparse trust-region step needs two variables and
+        # fails with an IndexError on one)
         res = least_squares(
-            lambda x: sw * cost(x, cams, sel), x0, jac_sparsity=pattern, loss="soft_l1", f_scale=FIT_MAX,
+            lambda x: sw * cost(x, cams, sel), x0, jac_sparsity=pattern if len(cams) > 1 else None,
+            loss="soft_l1", f_scale=FIT_MAX,
             xtol=1e-10, ftol=1e-12, gtol=1e-12, max_nfev=200,
         )
         every = pairs_of(cams)

@@ -180,6 +180,30 @@ def test_focals_of_one_image_cameras_recovered_across_cameras(noise_px):
     assert est2[0] == 500.0
 
 
+def test_one_free_camera_is_solved_against_determined_ones():
+    """A single camera left to determine (the others fixed by their own pairs, as when two sets of
+    photos of different sizes meet): its focal comes from the pairs across cameras. A one-variable
+    least squares with a Jacobian sparsity crashed in SciPy's trust-region subproblem (IndexError)
+    on such a capture."""
+    from glob3r_ns.calibration import calibrate_across_cameras
+
+    rng = np.random.default_rng(3)
+    focals = np.array([420.0, 2600.0, 900.0, 1500.0, 700.0, 2100.0, 1100.0, 560.0])
+    sizes = np.array([(1000, 700), (700, 1000), (1024, 683), (800, 800)] * 2)
+    pairs = _collection(rng, focals, sizes, jitter=1.0, noise_px=0.5)
+    determined = np.ones(8, bool)
+    determined[3] = False
+    start = focals.copy()
+    start[3] = 1.2 * sizes[3].max()  # 0.64x the truth
+    est, found = calibrate_across_cameras(
+        start, determined, sizes, [p[0] for p in pairs], [p[1] for p in pairs], [p[2] for p in pairs],
+        [p[3] for p in pairs],
+    )
+    assert found.all()
+    assert np.array_equal(est[determined], focals[determined])
+    assert abs(est[3] / focals[3] - 1) < 0.05, est[3] / focals[3]
+
+
 def test_focals_across_cameras_only_up_to_scale_when_the_optical_axes_meet():
     """Every camera looking at one point (an orbit): the pairs fix the focals' ratios, not their
     common scale; none is reported determined, and the scale stays the start's."""
