@@ -610,6 +610,23 @@ def _reregister(
     )
 
 
+def _separate_groups_warning(names: list[str], kept: int, groups: list[list[int]]) -> str:
+    """The warning for image groups that share no verified pair with the reconstructed one (two
+    scenes in one folder): they are never merged into one model, and their images are listed as
+    unregistered. groups: image indices of each other group of two or more images, largest first."""
+
+    def listed(group: list[int]) -> str:
+        shown = ", ".join(names[i] for i in group[:4])
+        return shown + (f" and {len(group) - 4} more" if len(group) > 4 else "")
+
+    parts = "; ".join(f"{len(g)} images ({listed(g)})" for g in groups)
+    return (
+        f"the images form {len(groups) + 1} groups that share no verified image pair: the largest "
+        f"({kept} images) was reconstructed, the others were left out: {parts}. Reconstruct each "
+        "group from a folder of its own"
+    )
+
+
 def _check_result(ref: RefineResult, images: ImageSet, config: PipelineConfig) -> None:
     """Raise ReconstructionError unless every registered camera is finite and plausible (a NaN or
     runaway camera is never returned as a success)."""
@@ -766,6 +783,9 @@ def _run_pipeline(images: ImageSet, config: PipelineConfig, progress, executor: 
     with stages.stage("view graph"):
         graph = build_view_graph(matches, tracks, n)
         init = initial_rotations(graph)
+    groups = [g for g in graph.dropped_components if len(g) >= 2]
+    if groups:
+        warnings.append(_separate_groups_warning(images.names, int(graph.component.sum()), groups))
     with stages.stage("rotation averaging"):
         if loop_report is not None and loop_report.kept and config.loops.pose_graph_pass:
             rot = average_rotations_with_loops(graph, set(loop_report.kept), config.rotation_averaging)

@@ -311,8 +311,8 @@ def reregister(
         )
         if len(pairs) < checks.min_observations:
             rejected[u] = (
-                f"{len(pairs)} 2D-3D matches from {len(verified)} verified pairs "
-                f"(< {checks.min_observations})"
+                f"{len(pairs)} 2D-3D matches from {len(verified)} verified pairs with registered "
+                f"images (< {checks.min_observations})"
             )
             continue
         keys = list(pairs)
