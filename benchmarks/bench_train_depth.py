@@ -183,6 +183,7 @@ def _splat_depth_setting(args) -> str:
     start = f", off before step {args.splat_depth_start}" if args.splat_depth_start > 0 else ""
     start += f", normalised by {args.splat_depth_normalize}"
     start += "" if args.splat_depth_densifies else ", in its own pass (densification on the colour alone)"
+    start += f", target resampled by {args.splat_depth_resample}"
     if args.splat_depth_final is None:
         return f"{args.splat_depth_type}, weight {args.splat_depth_mult} (constant){start}"
     return (f"{args.splat_depth_type}, weight {args.splat_depth_mult} -> {args.splat_depth_final} "
@@ -206,6 +207,7 @@ def run_splatfacto(split_json: Path, args, seed: int) -> dict[str, float]:
         cfg.pipeline.model.depth_loss_start_step = args.splat_depth_start
         cfg.pipeline.model.depth_loss_normalize = args.splat_depth_normalize
         cfg.pipeline.model.depth_loss_densifies = args.splat_depth_densifies
+        cfg.pipeline.datamanager.dataparser.depth_resample = args.splat_depth_resample
         if init is not None:
             cfg.pipeline.datamanager.dataparser.init_points = init
         init = cfg.pipeline.datamanager.dataparser.init_points
@@ -246,6 +248,9 @@ def main() -> None:
     parser.add_argument("--splat-depth-densifies", choices=["yes", "no"], default=None,
                         help="glob3r-splatfacto's depth_loss_densifies: the depth loss's gradient enters "
                              "densification (yes) or the depth is rendered in a pass of its own (no); default: the method's")
+    parser.add_argument("--splat-depth-resample", choices=["area", "nearest"], default=None,
+                        help="glob3r-data's depth_resample for glob3r-splatfacto: the depth target of a downscaled "
+                             "image by area from the full-resolution maps, or the depths_N map (default: the parser's)")
     parser.add_argument("--max-points", type=int, default=3000, help="seed points kept (both sides)")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--units-only", action="store_true",
@@ -279,6 +284,10 @@ def main() -> None:
         args.splat_depth_densifies = model.depth_loss_densifies
     else:
         args.splat_depth_densifies = args.splat_depth_densifies == "yes"
+    if args.splat_depth_resample is None:
+        from glob3r_ns.configs.splatfacto import Glob3rSplatDataParserConfig
+
+        args.splat_depth_resample = Glob3rSplatDataParserConfig().depth_resample
     if args.splat_depth_final is None:
         args.splat_depth_final = model.depth_loss_mult_final
     elif args.splat_depth_final.lower() == "none":

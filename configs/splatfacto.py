@@ -215,6 +215,13 @@ class Glob3rSplatDataParserConfig(Glob3rDataParserConfig):
     init_subsample: Literal["voxel", "random"] = "random"
     """How ``max_init_points`` are chosen: one per voxel of a grid sized to fit the count
     (``voxel_subsample``: spread over space), or a fixed-seed random subset (follows density)."""
+    depth_resample: Literal["area", "nearest"] = "nearest"
+    """How the depth target of a downscaled image (``--downscale-factor``) is made. "area": from
+    the full-resolution ``depth/`` and ``confidence/`` maps, per pixel the confidence-weighted mean
+    depth over its footprint, and as its confidence the footprint's mean confidence (pixels
+    without depth count 0), as the image itself is downscaled by area: at an occlusion edge the
+    pixel's colour blends two surfaces, and so does the rendered expected depth. "nearest": the
+    ``depths_N`` map (one full-resolution pixel's depth per pixel: nerfstudio's depth datasets)."""
 
 
 @dataclass
@@ -229,6 +236,7 @@ class Glob3rSplatDataParser(Glob3rDataParser):
         data_dir = cfg.data.parent if cfg.data.suffix == ".json" else cfg.data
         dense = data_dir / DENSE_PLY
         meta = out.metadata
+        meta["depth_resample"] = cfg.depth_resample
         cap = cfg.max_init_points
         if cfg.load_3D_points and cfg.init_points != "sparse" and dense.is_file():
             xyz, rgb = read_ply_points(dense)
@@ -294,8 +302,16 @@ class Glob3rSplatDataset(InputDataset):
     def __init__(self, dataparser_outputs: DataparserOutputs, scale_factor: float = 1.0):
         super().__init__(dataparser_outputs, scale_factor)
         self.depth_filenames = self.metadata.get("depth_filenames")
+        self.full_depth_filenames = self.metadata.get("depth_full_filenames")
         self.confidence_filenames = self.metadata.get("depth_confidence_filenames")
         self.depth_unit_scale_factor = float(self.metadata.get("depth_unit_scale_factor", 1e-3))
+        self.depth_resample = self.metadata.get("depth_resample", "nearest")
+
+    def _confidence(self, i: int) -> np.ndarray:
+        raw = cv2.imread(str(self.confidence_filenames[i]), cv2.IMREAD_UNCHANGED)
+        if raw is None:
+            raise FileNotFoundError(f"Could not read confidence map {self.confidence_filenames[i]}")
+        return raw.astype(np.float32) / CONFIDENCE_SCALE
 
     def get_metadata(self, data: dict) -> dict:
         if self.depth_filenames is None:
@@ -304,17 +320,62 @@ class Glob3rSplatDataset(InputDataset):
         camera = self._dataparser_outputs.cameras[i]
         height, width = int(camera.height), int(camera.width)
         scale = self.depth_unit_scale_factor * self._dataparser_outputs.dataparser_scale
-        depth = get_depth_image_from_path(self.depth_filenames[i], height, width, scale)[..., 0].numpy()
-        if self.confidence_filenames is not None:
-            raw = cv2.imread(str(self.confidence_filenames[i]), cv2.IMREAD_UNCHANGED)
-            if raw is None:
-                raise FileNotFoundError(f"Could not read confidence map {self.confidence_filenames[i]}")
-            conf = cv2.resize(raw.astype(np.float32) / CONFIDENCE_SCALE, (width, height), cv2.INTER_NEAREST)
+        if self.depth_resample == "area" and self.full_depth_filenames is not None:
+            full = self.full_depth_filenames[i]
+            d_full = get_depth_image_from_path(full, *_size_of(full), scale)[..., 0].numpy()
+            c_full = self._confidence(i) if self.confidence_filenames is not None else np.ones_like(d_full)
+            if c_full.shape != d_full.shape:
+                c_full = cv2.resize(c_full, d_full.shape[::-1], interpolation=cv2.INTER_NEAREST)
+            depth, conf = area_depth_target(d_full, c_full, (height, width))
         else:
-            conf = (depth > 0).astype(np.float32)
+            depth = get_depth_image_from_path(self.depth_filenames[i], height, width, scale)[..., 0].numpy()
+            if self.confidence_filenames is not None:
+                conf = cv2.resize(self._confidence(i), (width, height), interpolation=cv2.INTER_NEAREST)
+            else:
+                conf = (depth > 0).astype(np.float32)
         packed = np.stack([depth, conf * (depth > 0)], -1).astype(np.float32)
         packed = _undistort_like_image(packed, camera)
         return {"depth_image": torch.from_numpy(packed)}
+
+
+def _size_of(path: Path) -> tuple[int, int]:
+    """(height, width) of a depth map file (PNG or .npy), without decoding it twice."""
+    if path.suffix == ".npy":
+        return tuple(np.load(path, mmap_mode="r").shape[:2])  # type: ignore[return-value]
+    from PIL import Image
+
+    with Image.open(path) as im:
+        return im.height, im.width
+
+
+def area_depth_target(depth: np.ndarray, confidence: np.ndarray, size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """(depth, confidence) (h, w) at ``size`` = (h, w) from full-resolution maps (H, W) by area:
+    with weights c * (depth > 0), the weighted mean depth over each pixel's footprint and the
+    footprint's mean weight as its confidence (0 without depth). The same maps when the size is
+    already theirs. Footprints as OpenCV's INTER_AREA (the image downscale of the export)."""
+    h, w = size
+    weight = (confidence * (depth > 0)).astype(np.float32)
+    if depth.shape == (h, w):
+        return np.where(weight > 0, depth, 0.0).astype(np.float32), weight
+    num = cv2.resize(weight * depth.astype(np.float32), (w, h), interpolation=cv2.INTER_AREA)
+    den = cv2.resize(weight, (w, h), interpolation=cv2.INTER_AREA)
+    ok = den > 1e-6
+    return np.where(ok, num / np.where(ok, den, 1.0), 0.0).astype(np.float32), np.where(ok, den, 0.0).astype(np.float32)
+
+
+def _area_pool(packed: torch.Tensor, d: int) -> torch.Tensor:
+    """(H, W, 2) (depth, confidence) -> (H // d, W // d, 2) over d x d blocks: the
+    confidence-weighted mean depth and the mean confidence (``area_depth_target`` for the
+    integer factors of splatfacto's resolution schedule)."""
+    w = packed[..., 1:2]
+
+    def pool(x: torch.Tensor) -> torch.Tensor:
+        return torch.nn.functional.avg_pool2d(x.permute(2, 0, 1)[None], d)[0].permute(1, 2, 0)
+
+    num, den = pool(w * packed[..., :1]), pool(w)
+    ok = den > 1e-6
+    zero = torch.zeros_like(den)
+    return torch.cat([torch.where(ok, num / den.clamp_min(1e-6), zero), torch.where(ok, den, zero)], -1)
 
 
 def _undistort_like_image(maps: np.ndarray, camera: Cameras) -> np.ndarray:
@@ -514,8 +575,8 @@ class Glob3rSplatfactoModel(SplatfactoModel):
             )
         packed = batch["depth_image"].to(self.device)
         d = self._get_downscale_factor()
-        if d > 1:
-            packed = packed[d // 2 :: d, d // 2 :: d]
+        if d > 1:  # by area, as splatfacto downscales the image (its resolution schedule)
+            packed = _area_pool(packed, d)
         packed = packed[: shape[0], : shape[1]]
         if packed.shape[:2] != shape:
             raise ValueError(f"Depth map {tuple(packed.shape[:2])} does not match the render {shape}")

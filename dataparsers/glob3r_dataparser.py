@@ -174,6 +174,7 @@ class Glob3rDataParser(Nerfstudio):
 
         metadata = {
             "depth_filenames": self._depth_files(entries, data_dir, indices),
+            "depth_full_filenames": self._depth_full_files(entries, data_dir, indices),
             "depth_unit_scale_factor": cfg.depth_unit_scale_factor
             if cfg.depth_unit_scale_factor is not None
             else float(meta.get("depth_unit_scale_factor", 1e-3)),
@@ -270,6 +271,12 @@ class Glob3rDataParser(Nerfstudio):
             self._get_fname(Path(entries[i]["depth_file_path"]), data_dir, downsample_folder_prefix="depths_")
             for i in indices
         ]
+
+    def _depth_full_files(self, entries: list[dict], data_dir: Path, indices: np.ndarray) -> list[Path] | None:
+        """The full-resolution depth maps (``depth_file_path`` itself, not its ``depths_N`` copy)."""
+        if not all("depth_file_path" in e for e in entries):
+            return None
+        return [data_dir / entries[i]["depth_file_path"] for i in indices]
 
     def _confidence_files(
         self, entries: list[dict], data_dir: Path, indices: np.ndarray

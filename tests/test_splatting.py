@@ -401,3 +401,74 @@ def test_voxel_subsample_keeps_sparse_regions_that_a_random_subset_drops():
     # the cluster still gets seeds, and nothing is dropped when the cap is not reached
     assert np.sum(keep < cluster.shape[0]) >= 1
     assert np.array_equal(voxel_subsample(xyz[:300], 400), np.arange(300))
+
+
+def test_area_depth_target_blends_depth_where_the_image_blends_colour():
+    """A downscaled pixel's depth target is its footprint's confidence-weighted mean depth, its
+    confidence the footprint's mean (pixels without depth count 0): at an occlusion edge the
+    target lies between the two surfaces, as the image's area-averaged colour does."""
+    from glob3r_ns.configs.splatfacto import area_depth_target
+
+    depth = np.zeros((4, 8), np.float32)
+    conf = np.zeros((4, 8), np.float32)
+    depth[:, :2], depth[:, 2:4] = 1.0, 3.0  # block 0: an edge between depth 1 and depth 3
+    conf[:, :4] = 1.0
+    depth[0, 4], conf[0, 4] = 5.0, 0.8  # block 1: one pixel of 16 with depth
+    depth[:, 6:] = 7.0  # block 2 has depth but zero confidence; block 3 none
+    d, c = area_depth_target(depth, conf, (1, 2))
+    assert d.shape == (1, 2) and c.shape == (1, 2)
+    # blocks of 4 x 4: (1 + 3) / 2, and the lone pixel's depth at 0.8 / 16
+    assert d[0, 0] == pytest.approx(2.0) and c[0, 0] == pytest.approx(1.0)
+    assert d[0, 1] == pytest.approx(5.0) and c[0, 1] == pytest.approx(0.05)
+    d, c = area_depth_target(depth, conf, (1, 4))  # blocks of 4 x 2
+    assert np.allclose(d, [[1.0, 3.0, 5.0, 0.0]]) and np.allclose(c, [[1.0, 1.0, 0.1, 0.0]])
+    # at the maps' own size: unchanged, no depth where the confidence is 0
+    d, c = area_depth_target(depth, conf, (4, 8))
+    assert np.array_equal(c, conf) and np.array_equal(d, np.where(conf > 0, depth, 0.0))
+
+
+@pytest.fixture(scope="module")
+def synthetic_out_2(tmp_path_factory):
+    """``synthetic_out``'s scene at 80 x 64 with the images_2 / depths_2 copies."""
+    from glob3r_ns.evaluation.splat import export_synthetic
+    from glob3r_ns.synthetic import SyntheticConfig, render_scene
+
+    scene = render_scene(SyntheticConfig(num_images=5, width=80, height=64, seed=3, supersample=1, k1=-0.05))
+    out = tmp_path_factory.mktemp("splat2") / "out"
+    return export_synthetic(scene, out, num_points=60, dense_points=400, num_downscales=1), scene
+
+
+@pytest.mark.parametrize("resample", ["area", "nearest"])
+def test_downscaled_depth_target_follows_depth_resample(synthetic_out_2, resample):
+    """At ``--downscale-factor 2``: "area" makes the target from the full-resolution depth/ and
+    confidence/ maps (``area_depth_target``), "nearest" reads the depths_2 map."""
+    import json
+    from pathlib import Path
+
+    import cv2
+    from glob3r_ns.configs.splatfacto import _undistort_like_image, area_depth_target
+
+    from glob3r_ns.evaluation.splat import splatfacto_config, train_splatfacto
+    from glob3r_ns.export import CONFIDENCE_SCALE
+
+    out, _ = synthetic_out_2
+    cfg = splatfacto_config(out, depth_loss_mult=1.0, steps=1, max_init_points=300, sh_degree=0)
+    parser = cfg.pipeline.datamanager.dataparser
+    parser.downscale_factor, parser.depth_resample = 2, resample
+    dm = train_splatfacto(cfg, steps=0).pipeline.datamanager
+    ds = dm.train_dataset
+    meta = json.loads((out / "transforms.json").read_text())
+    frame = next(f for f in meta["frames"] if Path(f["file_path"]).name == ds.image_filenames[0].name)
+    scale = ds.depth_unit_scale_factor * ds._dataparser_outputs.dataparser_scale
+    full = cv2.imread(str(out / frame["depth_file_path"]), cv2.IMREAD_UNCHANGED).astype(np.float32) * scale
+    conf = cv2.imread(str(out / frame["depth_confidence_file_path"]), cv2.IMREAD_UNCHANGED) / CONFIDENCE_SCALE
+    h, w = int(ds.cameras[0].height), int(ds.cameras[0].width)
+    packed = ds.get_metadata({"image_idx": 0})["depth_image"].numpy()
+    if resample == "area":
+        d, c = area_depth_target(full, conf.astype(np.float32), (h, w))
+    else:
+        d = cv2.imread(str(ds.depth_filenames[0]), cv2.IMREAD_UNCHANGED).astype(np.float32) * scale
+        c = cv2.resize(conf.astype(np.float32), (w, h), interpolation=cv2.INTER_NEAREST) * (d > 0)
+    ref = _undistort_like_image(np.stack([d, c], -1).astype(np.float32), ds.cameras[0])
+    assert packed.shape == (h, w, 2) and np.allclose(packed, ref, atol=1e-6)
+    assert "depths_2" in str(ds.depth_filenames[0])

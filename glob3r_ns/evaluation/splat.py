@@ -33,13 +33,16 @@ __all__ = [
 ]
 
 
-def export_synthetic(scene, out: Path, *, num_points: int = 400, dense_points: int = 0, seed: int = 0) -> Path:
+def export_synthetic(
+    scene, out: Path, *, num_points: int = 400, dense_points: int = 0, seed: int = 0, num_downscales: int = 0
+) -> Path:
     """Export ``scene`` (``glob3r_ns.synthetic.SyntheticScene``) to ``out`` as our export does.
 
     Sparse points: ``num_points`` pixels per view with a surface, back-projected with the exact
     depth (one observation each). Depth: the exact z-depth, confidence 1 where a surface is seen
     and 0 on the sky. ``dense_points`` > 0 also writes ``out/dense_pc.ply`` (binary) with that
-    many points back-projected from the depth of all views. Returns ``out``.
+    many points back-projected from the depth of all views. ``num_downscales``: also the images_2 ..
+    and depths_2 .. copies. Returns ``out``.
     """
     import cv2
 
@@ -102,7 +105,7 @@ def export_synthetic(scene, out: Path, *, num_points: int = 400, dense_points: i
         ordered=True,
         camera_of_image=np.zeros(n, dtype=np.int64),
     )
-    export_reconstruction(recon, images, out)
+    export_reconstruction(recon, images, out, num_downscales=num_downscales)
     if dense_points > 0:
         per_view = max(1, dense_points // n)
         dpts, dcols = zip(*[backproject(i, per_view)[::2] for i in range(n)], strict=True)
