@@ -184,6 +184,7 @@ def _splat_depth_setting(args) -> str:
     start += f", normalised by {args.splat_depth_normalize}"
     start += "" if args.splat_depth_densifies else ", in its own pass (densification on the colour alone)"
     start += f", target resampled by {args.splat_depth_resample}"
+    start += "" if args.splat_depth_tolerance is None else f", Huber within {args.splat_depth_tolerance:g} relative"
     if args.splat_depth_final is None:
         return f"{args.splat_depth_type}, weight {args.splat_depth_mult} (constant){start}"
     return (f"{args.splat_depth_type}, weight {args.splat_depth_mult} -> {args.splat_depth_final} "
@@ -208,6 +209,7 @@ def run_splatfacto(split_json: Path, args, seed: int) -> dict[str, float]:
         cfg.pipeline.model.depth_loss_normalize = args.splat_depth_normalize
         cfg.pipeline.model.depth_loss_densifies = args.splat_depth_densifies
         cfg.pipeline.datamanager.dataparser.depth_resample = args.splat_depth_resample
+        cfg.pipeline.model.depth_loss_tolerance = args.splat_depth_tolerance
         if init is not None:
             cfg.pipeline.datamanager.dataparser.init_points = init
         init = cfg.pipeline.datamanager.dataparser.init_points
@@ -251,6 +253,9 @@ def main() -> None:
     parser.add_argument("--splat-depth-resample", choices=["area", "nearest"], default=None,
                         help="glob3r-data's depth_resample for glob3r-splatfacto: the depth target of a downscaled "
                              "image by area from the full-resolution maps, or the depths_N map (default: the parser's)")
+    parser.add_argument("--splat-depth-tolerance", default=None,
+                        help="glob3r-splatfacto's depth_loss_tolerance (Huber, relative depth; 'none': none; "
+                             "default: the method's)")
     parser.add_argument("--max-points", type=int, default=3000, help="seed points kept (both sides)")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--units-only", action="store_true",
@@ -288,6 +293,12 @@ def main() -> None:
         from glob3r_ns.configs.splatfacto import Glob3rSplatDataParserConfig
 
         args.splat_depth_resample = Glob3rSplatDataParserConfig().depth_resample
+    if args.splat_depth_tolerance is None:
+        args.splat_depth_tolerance = model.depth_loss_tolerance
+    elif args.splat_depth_tolerance.lower() == "none":
+        args.splat_depth_tolerance = None
+    else:
+        args.splat_depth_tolerance = float(args.splat_depth_tolerance)
     if args.splat_depth_final is None:
         args.splat_depth_final = model.depth_loss_mult_final
     elif args.splat_depth_final.lower() == "none":

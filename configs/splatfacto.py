@@ -424,6 +424,11 @@ class Glob3rSplatfactoModelConfig(SplatfactoModelConfig):
     depth (a view with depth on 1 % of its pixels pulls each of them 100x as hard)."""
     min_depth_confidence: float = 0.0
     """Pixels of confidence at or below this carry no depth loss."""
+    depth_loss_tolerance: float | None = None
+    """A relative depth tolerance for the depth loss (Huber, ``confidence_weighted_depth_loss``'s
+    ``huber``): a residual under tolerance * D* is penalised quadratically, so the loss pulls in
+    proportion to it instead of with its full weight; above, as before. The stereo depth is
+    consistent between views to ``MVSConfig.consistency_depth`` (1 %); None: no tolerance."""
     depth_loss_densifies: bool = True
     """Whether the depth terms' gradient enters densification. Splatfacto splits and clones the
     Gaussians whose 2D means gathered a large gradient; rendered in the colour's pass (True), the
@@ -595,6 +600,7 @@ class Glob3rSplatfactoModel(SplatfactoModel):
             loss = confidence_weighted_depth_loss(
                 outputs["expected_depth"], target, conf, self.config.min_depth_confidence,
                 kind=self.config.depth_loss_type, normalize=self.config.depth_loss_normalize,
+                huber=self.config.depth_loss_tolerance,
             )
             loss_dict["depth_loss"] = self.depth_loss_weight() * loss
         if self.training and self.config.normal_smoothness_mult > 0:

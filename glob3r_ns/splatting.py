@@ -296,6 +296,7 @@ def confidence_weighted_depth_loss(
     min_confidence: float = 0.0,
     kind: DepthLossType = "absolute",
     normalize: DepthNormalizer = "confidence",
+    huber: float | None = None,
 ) -> Tensor:
     """sum(c * r) / n over pixels with target > 0 and c > min_confidence, the residual r by
     ``kind``, n by ``normalize``: "confidence" sum(c), the confidence-weighted mean residual (an
@@ -310,6 +311,12 @@ def confidence_weighted_depth_loss(
     - "inverse": r = |1 / depth - 1 / target| (1 / scene units; near surfaces weigh more, as in
       disparity). ``depth`` is floored at 0.01 * target in the division, so pixels that render
       (almost) nothing give a bounded residual and no gradient instead of an infinite one.
+
+    huber: a relative depth tolerance h (None: none): the residual r is penalised as
+    r^2 / (2 t) below t and r - t / 2 above (Huber), t being h as that kind measures it: h * target
+    ("absolute"), h ("relative"), h / target ("inverse", to first order). Within the tolerance the
+    pull is proportional to the residual instead of the full weight of an absolute value: a depth
+    target known to about h is not enforced more closely than that.
 
     depth, target, confidence: (H, W, 1) (or any equal shape); target 0 = no depth. Returns a
     scalar (0 with no supervised pixel). Pixels of zero confidence contribute nothing, and to
@@ -336,6 +343,12 @@ def confidence_weighted_depth_loss(
         residual = torch.where(weight > 0, (depth - target).abs(), torch.zeros_like(depth))
         if kind == "relative":
             residual = residual / safe_target
+    if huber is not None:
+        if huber <= 0:
+            raise ValueError(f"huber must be > 0 (a relative depth tolerance), got {huber}")
+        t = huber * (safe_target if kind == "absolute" else 1.0 / safe_target if kind == "inverse" else 1.0)
+        t = torch.as_tensor(t, dtype=residual.dtype, device=residual.device)
+        residual = torch.where(residual < t, residual * residual / (2.0 * t), residual - 0.5 * t)
     return (weight * residual).sum() / (total if normalize == "confidence" else depth.numel())
 
 

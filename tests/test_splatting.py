@@ -472,3 +472,27 @@ def test_downscaled_depth_target_follows_depth_resample(synthetic_out_2, resampl
     ref = _undistort_like_image(np.stack([d, c], -1).astype(np.float32), ds.cameras[0])
     assert packed.shape == (h, w, 2) and np.allclose(packed, ref, atol=1e-6)
     assert "depths_2" in str(ds.depth_filenames[0])
+
+
+def test_depth_loss_tolerance_is_huber_in_relative_depth():
+    """Within the tolerance (h * target for "absolute") the penalty is r^2 / (2 t), beyond it
+    r - t / 2; a residual far beyond it costs what the plain loss costs, less t / 2."""
+    depth = torch.tensor([[[1.005], [2.1], [4.0]]])  # residuals 0.005, 0.1, 0 (target 0 is no depth)
+    target = torch.tensor([[[1.0], [2.0], [0.0]]])
+    conf = torch.ones_like(depth)
+    h = 0.01  # tolerances 0.01 and 0.02 at targets 1 and 2
+    got = confidence_weighted_depth_loss(depth, target, conf, huber=h)
+    want = (0.005**2 / (2 * 0.01) + (0.1 - 0.01)) / 2.0
+    assert float(got) == pytest.approx(want, rel=1e-5)
+    # "relative": the tolerance is h itself; "inverse": h / target
+    got = confidence_weighted_depth_loss(depth, target, conf, kind="relative", huber=h)
+    assert float(got) == pytest.approx((0.005**2 / 0.02 + (0.05 - 0.005)) / 2.0, rel=1e-5)
+    got = confidence_weighted_depth_loss(depth, target, conf, kind="inverse", huber=h)
+    r0, r1 = 1.0 - 1.0 / 1.005, 0.5 - 1.0 / 2.1  # tolerances 0.01 and 0.005: r0 within, r1 beyond
+    assert float(got) == pytest.approx((r0**2 / 0.02 + (r1 - 0.0025)) / 2.0, rel=1e-4)
+    # the gradient within the tolerance is r / t, not the sign's full weight
+    d = torch.tensor([[[1.005]]], requires_grad=True)
+    confidence_weighted_depth_loss(d, torch.ones_like(d), torch.ones_like(d), huber=h).backward()
+    assert float(d.grad) == pytest.approx(0.5, rel=1e-4)
+    with pytest.raises(ValueError, match="huber"):
+        confidence_weighted_depth_loss(depth, target, conf, huber=0.0)
