@@ -221,7 +221,8 @@ class Glob3rSplatDataParserConfig(Glob3rDataParserConfig):
     depth over its footprint, and as its confidence the footprint's mean confidence (pixels
     without depth count 0), as the image itself is downscaled by area: at an occlusion edge the
     pixel's colour blends two surfaces, and so does the rendered expected depth. "nearest": the
-    ``depths_N`` map (one full-resolution pixel's depth per pixel: nerfstudio's depth datasets)."""
+    ``depths_N`` map (one full-resolution pixel's depth per pixel: nerfstudio's depth datasets).
+    Splatfacto's resolution schedule downscales the target the same way (block means or a sample)."""
 
 
 @dataclass
@@ -580,8 +581,9 @@ class Glob3rSplatfactoModel(SplatfactoModel):
             )
         packed = batch["depth_image"].to(self.device)
         d = self._get_downscale_factor()
-        if d > 1:  # by area, as splatfacto downscales the image (its resolution schedule)
-            packed = _area_pool(packed, d)
+        if d > 1:  # splatfacto's resolution schedule: as the dataset made the target
+            area = (self.kwargs.get("metadata") or {}).get("depth_resample") == "area"
+            packed = _area_pool(packed, d) if area else packed[d // 2 :: d, d // 2 :: d]
         packed = packed[: shape[0], : shape[1]]
         if packed.shape[:2] != shape:
             raise ValueError(f"Depth map {tuple(packed.shape[:2])} does not match the render {shape}")

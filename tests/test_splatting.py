@@ -455,7 +455,8 @@ def test_downscaled_depth_target_follows_depth_resample(synthetic_out_2, resampl
     cfg = splatfacto_config(out, depth_loss_mult=1.0, steps=1, max_init_points=300, sh_degree=0)
     parser = cfg.pipeline.datamanager.dataparser
     parser.downscale_factor, parser.depth_resample = 2, resample
-    dm = train_splatfacto(cfg, steps=0).pipeline.datamanager
+    run = train_splatfacto(cfg, steps=0)
+    dm, model = run.pipeline.datamanager, run.pipeline.model
     ds = dm.train_dataset
     meta = json.loads((out / "transforms.json").read_text())
     frame = next(f for f in meta["frames"] if Path(f["file_path"]).name == ds.image_filenames[0].name)
@@ -472,6 +473,18 @@ def test_downscaled_depth_target_follows_depth_resample(synthetic_out_2, resampl
     ref = _undistort_like_image(np.stack([d, c], -1).astype(np.float32), ds.cameras[0])
     assert packed.shape == (h, w, 2) and np.allclose(packed, ref, atol=1e-6)
     assert "depths_2" in str(ds.depth_filenames[0])
+    # splatfacto's resolution schedule (here 1/2 of that at step 0) downscales it the same way
+    model.config.num_downscales = 1
+    batch = {"depth_image": torch.from_numpy(packed)}
+    target, confidence = model._depth_target(batch, (h // 2, w // 2))
+    blocks = packed[: h // 2 * 2, : w // 2 * 2].reshape(h // 2, 2, w // 2, 2, 2)
+    if resample == "area":
+        wsum = blocks[..., 1].sum((1, 3))
+        mean = np.where(wsum > 0, (blocks[..., 0] * blocks[..., 1]).sum((1, 3)) / np.maximum(wsum, 1e-12), 0.0)
+        assert np.allclose(target[..., 0].numpy(), mean, atol=1e-5)
+        assert np.allclose(confidence[..., 0].numpy(), wsum / 4.0, atol=1e-6)
+    else:
+        assert np.array_equal(target[..., 0].numpy(), packed[1::2, 1::2, 0][: h // 2, : w // 2])
 
 
 def test_depth_loss_tolerance_is_huber_in_relative_depth():
