@@ -221,6 +221,13 @@ def run_splatfacto(split_json: Path, args, seed: int) -> dict[str, float]:
     return psnr
 
 
+def _float_or_none(flag: str | None, default: float | None) -> float | None:
+    """An optional-number flag: not given -> the method's ``default``; "none" -> None; else a float."""
+    if flag is None:
+        return default
+    return None if flag.lower() == "none" else float(flag)
+
+
 def main() -> None:
     from bench_splat import prepare
 
@@ -293,18 +300,8 @@ def main() -> None:
         from glob3r_ns.configs.splatfacto import Glob3rSplatDataParserConfig
 
         args.splat_depth_resample = Glob3rSplatDataParserConfig().depth_resample
-    if args.splat_depth_tolerance is None:
-        args.splat_depth_tolerance = model.depth_loss_tolerance
-    elif args.splat_depth_tolerance.lower() == "none":
-        args.splat_depth_tolerance = None
-    else:
-        args.splat_depth_tolerance = float(args.splat_depth_tolerance)
-    if args.splat_depth_final is None:
-        args.splat_depth_final = model.depth_loss_mult_final
-    elif args.splat_depth_final.lower() == "none":
-        args.splat_depth_final = None
-    else:
-        args.splat_depth_final = float(args.splat_depth_final)
+    args.splat_depth_tolerance = _float_or_none(args.splat_depth_tolerance, model.depth_loss_tolerance)
+    args.splat_depth_final = _float_or_none(args.splat_depth_final, model.depth_loss_mult_final)
     rows: dict[str, dict[str, list]] = {}
     with tempfile.TemporaryDirectory(prefix="bench_train_depth_") as tmp:
         for out in args.data:
