@@ -420,6 +420,10 @@ def load_image_set(
     paths = find_images(root, recursive=recursive)
     if not paths:
         raise ImageLoadError(_empty_message(root, recursive))
+    where = "" if recursive else _subfolder_images(root)
+    if where:
+        log.warning("Images in subfolders of %s are not read, only the %d in the folder itself: %s; "
+                    "pass a subfolder to reconstruct its images", root, len(paths), where)
 
     names, orig_sizes, exif_focals, bad = [], [], [], []
     spill = max_resident is not None and len(paths) > max_resident
@@ -501,17 +505,21 @@ def load_image_set(
     )
 
 
+def _subfolder_images(root: Path) -> str:
+    """The subfolders of ``root`` that hold images, with their image counts ("a/ (3), b/ (5)"),
+    or "" when none does."""
+    sub: dict[str, int] = {}
+    for p in find_images(root, recursive=True):
+        parts = p.relative_to(root).parts
+        if len(parts) > 1:
+            sub[parts[0]] = sub.get(parts[0], 0) + 1
+    return ", ".join(f"{k}/ ({v})" for k, v in sorted(sub.items(), key=lambda kv: natural_key(kv[0])))
+
+
 def _empty_message(root: Path, recursive: bool) -> str:
     exts = ", ".join(SUPPORTED_EXTENSIONS)
     msg = f"No images in {root} (supported extensions: {exts})."
-    if not recursive:
-        sub = {}
-        for p in find_images(root, recursive=True):
-            top = p.relative_to(root).parts[0]
-            sub[top] = sub.get(top, 0) + 1
-        if sub:
-            where = ", ".join(
-                f"{k}/ ({v})" for k, v in sorted(sub.items(), key=lambda kv: natural_key(kv[0]))
-            )
-            msg += f" Subfolders hold images: {where}; pass one of them, or search recursively."
+    where = "" if recursive else _subfolder_images(root)
+    if where:
+        msg += f" Subfolders hold images: {where}; pass one of them, or search recursively."
     return msg

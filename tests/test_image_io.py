@@ -275,6 +275,23 @@ def test_empty_folder_lists_extensions_and_subfolders(tmp_path):
     assert s.names == ["train/r_0.png", "train/r_1.png"]
 
 
+def test_images_in_subfolders_beside_the_folders_own_are_named_as_not_read(tmp_path, caplog):
+    """A folder with images of its own and more in a subfolder: its own are read, and a warning
+    says which subfolders hold images that are not."""
+    for i in range(2):
+        _save(tmp_path / f"top_{i}.png", _rgb(seed=i))
+        (tmp_path / "cam 1").mkdir(exist_ok=True)
+        _save(tmp_path / "cam 1" / f"sub_{i}.png", _rgb(seed=5 + i))
+    with caplog.at_level("WARNING", logger="glob3r_ns.image_io"):
+        s = load_image_set(tmp_path)
+    assert s.names == ["top_0.png", "top_1.png"]
+    assert any("not read" in r.getMessage() and "cam 1/ (2)" in r.getMessage() for r in caplog.records), caplog.text
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="glob3r_ns.image_io"):
+        s = load_image_set(tmp_path, recursive=True)
+    assert len(s.names) == 4 and not any("not read" in r.getMessage() for r in caplog.records)
+
+
 def test_corrupt_files_are_all_named(tmp_path):
     for i in range(3):
         _save(tmp_path / f"good{i}.png", _rgb(seed=i))
