@@ -610,10 +610,11 @@ def _reregister(
     )
 
 
-def _separate_groups_warning(names: list[str], kept: int, groups: list[list[int]]) -> str:
+def _separate_groups_warning(names: list[str], registered: int, groups: list[list[int]]) -> str:
     """The warning for image groups that share no verified pair with the reconstructed one (two
     scenes in one folder): they are never merged into one model, and their images are listed as
-    unregistered. groups: image indices of each other group of two or more images, largest first."""
+    unregistered. registered: the images the model holds; groups: the still unregistered image
+    indices of each other group of the view graph (two or more), largest first."""
 
     def listed(group: list[int]) -> str:
         shown = ", ".join(names[i] for i in group[:4])
@@ -622,8 +623,8 @@ def _separate_groups_warning(names: list[str], kept: int, groups: list[list[int]
     parts = "; ".join(f"{len(g)} images ({listed(g)})" for g in groups)
     return (
         f"the images form {len(groups) + 1} groups that share no verified image pair: the largest "
-        f"({kept} images) was reconstructed, the others were left out: {parts}. Reconstruct each "
-        "group from a folder of its own"
+        f"was reconstructed ({registered} images registered), the others were left out: {parts}. "
+        "Reconstruct each group from a folder of its own"
     )
 
 
@@ -783,9 +784,6 @@ def _run_pipeline(images: ImageSet, config: PipelineConfig, progress, executor: 
     with stages.stage("view graph"):
         graph = build_view_graph(matches, tracks, n)
         init = initial_rotations(graph)
-    groups = [g for g in graph.dropped_components if len(g) >= 2]
-    if groups:
-        warnings.append(_separate_groups_warning(images.names, int(graph.component.sum()), groups))
     with stages.stage("rotation averaging"):
         if loop_report is not None and loop_report.kept and config.loops.pose_graph_pass:
             rot = average_rotations_with_loops(graph, set(loop_report.kept), config.rotation_averaging)
@@ -893,6 +891,12 @@ def _run_pipeline(images: ImageSet, config: PipelineConfig, progress, executor: 
             ref, found, failed = _reregister(ref, images, frontend, all_matches, plan, descriptors, config)
         warnings += [f"{images.names[i]} re-registered by absolute pose: {why}" for i, why in found.items()]
         warnings += [f"{images.names[i]} not registered: {why}" for i, why in failed.items()]
+    # groups of the view graph left out that are still unregistered (re-registration may have
+    # placed some of their images): another scene, never merged into this model
+    left = [[i for i in g if not ref.poses.registered[i]] for g in graph.dropped_components]
+    groups = [g for g in left if len(g) >= 2]
+    if groups:
+        warnings.append(_separate_groups_warning(images.names, int(ref.poses.registered.sum()), groups))
     for w in warnings:
         logger.warning(w)
     _check_result(ref, images, config)

@@ -217,7 +217,7 @@ def test_two_unrelated_scenes_register_the_larger_and_never_merge(tmp_path, mode
     assert rec.num_registered == 8
     # and it says so: the other scene is a group of its own, left out
     groups = [w for w in result.warnings if "share no verified image pair" in w]
-    assert len(groups) == 1 and "largest (8 images)" in groups[0] and "5 images (b_" in groups[0], result.warnings
+    assert len(groups) == 1 and "(8 images registered)" in groups[0] and "5 images (b_" in groups[0], result.warnings
     a = scenes["a"]
     idx = [rec.names.index(f"a_{n}") for n in a.names]
     for p, q in [(0, 3), (1, 7), (2, 5)]:  # relative rotations of scene a against its truth
