@@ -55,6 +55,7 @@ __all__ = [
     "load_image",
     "load_image_set",
     "natural_key",
+    "unread_subfolders_message",
 ]
 
 log = logging.getLogger(__name__)
@@ -420,10 +421,9 @@ def load_image_set(
     paths = find_images(root, recursive=recursive)
     if not paths:
         raise ImageLoadError(_empty_message(root, recursive))
-    where = "" if recursive else _subfolder_images(root)
-    if where:
-        log.warning("Images in subfolders of %s are not read, only the %d in the folder itself: %s; "
-                    "pass a subfolder to reconstruct its images", root, len(paths), where)
+    unread = "" if recursive else unread_subfolders_message(root, len(paths))
+    if unread:
+        log.warning(unread)
 
     names, orig_sizes, exif_focals, bad = [], [], [], []
     spill = max_resident is not None and len(paths) > max_resident
@@ -514,6 +514,16 @@ def _subfolder_images(root: Path) -> str:
         if len(parts) > 1:
             sub[parts[0]] = sub.get(parts[0], 0) + 1
     return ", ".join(f"{k}/ ({v})" for k, v in sorted(sub.items(), key=lambda kv: natural_key(kv[0])))
+
+
+def unread_subfolders_message(root: Path, num_read: int) -> str:
+    """The warning for a folder whose subfolders hold images that a non-recursive search does
+    not read (beside the ``num_read`` of the folder itself), or "" when none does."""
+    where = _subfolder_images(root)
+    if not where:
+        return ""
+    return (f"Images in subfolders of {root} are not read, only the {num_read} in the folder itself: "
+            f"{where}; pass a subfolder to reconstruct its images")
 
 
 def _empty_message(root: Path, recursive: bool) -> str:

@@ -362,7 +362,7 @@ class ProcessGlob3r:
 
     def run(self, data: Path):
         """Process ``data`` into ``self.output_dir``; returns (PipelineResult, ExportResult, renamed)."""
-        from glob3r_ns.image_io import ImageLoadError, find_images
+        from glob3r_ns.image_io import ImageLoadError, find_images, unread_subfolders_message
         from glob3r_ns.pipeline import ReconstructionError, reconstruct
         from glob3r_ns.rotation_only import PureRotationError, handle_pure_rotation
 
@@ -371,6 +371,9 @@ class ProcessGlob3r:
             data, output_dir, self.skip_image_processing, self.num_downscales, self.num_frames_target
         )
         sources = find_images(data) if kind == "images" else []
+        unread = unread_subfolders_message(data, len(sources)) if sources and not self.skip_image_processing else ""
+        if unread:  # the images are staged in OUT/images: the loader sees only those
+            logger.warning(unread)
         names = [p.relative_to(data).as_posix() for p in sources] if not self.skip_image_processing else None
         config = self.pipeline_config(kind, names if kind == "images" else None)
         writes, stale = _outputs(self.num_downscales, images=not self.skip_image_processing)

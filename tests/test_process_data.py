@@ -12,6 +12,7 @@ import hashlib
 import itertools
 import json
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -103,6 +104,18 @@ def test_outputs_like_ns_process_data_images(tmp_path, scene, monkeypatch):
     for k, p in enumerate(src):
         assert (out / "images" / names[k]).read_bytes() == p.read_bytes()
     assert not list(out.glob(".glob3r-tmp-*"))
+
+
+def test_images_in_subfolders_of_data_are_named_as_not_read(tmp_path, scene, monkeypatch, caplog):
+    """The images are staged in OUT/images, where the loader cannot see --data's subfolders: the
+    command itself names them (the user's folder, not the staging copy)."""
+    monkeypatch.setattr("glob3r_ns.pipeline.reconstruct", _fake_reconstruct(tmp_path / "s", with_depth=False))
+    (scene / "more").mkdir()
+    shutil.copy(next(iter(sorted(scene.glob("*.png")))), scene / "more" / "extra.png")
+    with caplog.at_level("WARNING"):
+        assert _run(_cmd(tmp_path / "out", data=scene)) == 0
+    lines = [r.getMessage() for r in caplog.records if "not read" in r.getMessage()]
+    assert len(lines) == 1 and str(scene) in lines[0] and "more/ (1)" in lines[0] and "only the 8" in lines[0], lines
 
 
 def test_rerun_replaces_only_our_outputs(tmp_path, scene, monkeypatch):
