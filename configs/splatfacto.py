@@ -353,7 +353,8 @@ def area_depth_target(depth: np.ndarray, confidence: np.ndarray, size: tuple[int
     """(depth, confidence) (h, w) at ``size`` = (h, w) from full-resolution maps (H, W) by area:
     with weights c * (depth > 0), the weighted mean depth over each pixel's footprint and the
     footprint's mean weight as its confidence (0 without depth). The same maps when the size is
-    already theirs. Footprints as OpenCV's INTER_AREA (the image downscale of the export)."""
+    already theirs. Footprints as OpenCV's INTER_AREA (the image downscale of the export; for an
+    integer factor, block means, as splatfacto's resolution schedule downscales the image)."""
     h, w = size
     weight = (confidence * (depth > 0)).astype(np.float32)
     if depth.shape == (h, w):
@@ -362,21 +363,6 @@ def area_depth_target(depth: np.ndarray, confidence: np.ndarray, size: tuple[int
     den = cv2.resize(weight, (w, h), interpolation=cv2.INTER_AREA)
     ok = den > 1e-6
     return np.where(ok, num / np.where(ok, den, 1.0), 0.0).astype(np.float32), np.where(ok, den, 0.0).astype(np.float32)
-
-
-def _area_pool(packed: torch.Tensor, d: int) -> torch.Tensor:
-    """(H, W, 2) (depth, confidence) -> (H // d, W // d, 2) over d x d blocks: the
-    confidence-weighted mean depth and the mean confidence (``area_depth_target`` for the
-    integer factors of splatfacto's resolution schedule)."""
-    w = packed[..., 1:2]
-
-    def pool(x: torch.Tensor) -> torch.Tensor:
-        return torch.nn.functional.avg_pool2d(x.permute(2, 0, 1)[None], d)[0].permute(1, 2, 0)
-
-    num, den = pool(w * packed[..., :1]), pool(w)
-    ok = den > 1e-6
-    zero = torch.zeros_like(den)
-    return torch.cat([torch.where(ok, num / den.clamp_min(1e-6), zero), torch.where(ok, den, zero)], -1)
 
 
 def _undistort_like_image(maps: np.ndarray, camera: Cameras) -> np.ndarray:
@@ -573,18 +559,23 @@ class Glob3rSplatfactoModel(SplatfactoModel):
         return out
 
     def _depth_target(self, batch: dict, shape: tuple[int, int]) -> tuple[torch.Tensor, torch.Tensor]:
-        """(depth, confidence), each (H, W, 1) at the rendered size (nearest-neighbour downscale)."""
+        """(depth, confidence), each (H, W, 1) at the rendered size: under splatfacto's resolution
+        schedule (factor d) downscaled as the dataset made the target, d x d block means
+        (``area_depth_target``) for "area", a sample per block for "nearest"."""
         if "depth_image" not in batch:
             raise ValueError(
                 "glob3r-splatfacto's depth loss needs depth maps: run ns-process-data glob3r with depth "
                 "(depth/ and confidence/ in OUT), or pass --pipeline.model.depth-loss-mult 0"
             )
-        packed = batch["depth_image"].to(self.device)
+        packed = batch["depth_image"]
         d = self._get_downscale_factor()
-        if d > 1:  # splatfacto's resolution schedule: as the dataset made the target
-            area = (self.kwargs.get("metadata") or {}).get("depth_resample") == "area"
-            packed = _area_pool(packed, d) if area else packed[d // 2 :: d, d // 2 :: d]
-        packed = packed[: shape[0], : shape[1]]
+        if d > 1 and (self.kwargs.get("metadata") or {}).get("depth_resample") == "area":
+            h, w = packed.shape[0] // d, packed.shape[1] // d
+            blocks = packed[: h * d, : w * d].cpu().numpy()  # whole blocks: INTER_AREA is their mean
+            packed = torch.from_numpy(np.stack(area_depth_target(blocks[..., 0], blocks[..., 1], (h, w)), -1))
+        elif d > 1:
+            packed = packed[d // 2 :: d, d // 2 :: d]
+        packed = packed.to(self.device)[: shape[0], : shape[1]]
         if packed.shape[:2] != shape:
             raise ValueError(f"Depth map {tuple(packed.shape[:2])} does not match the render {shape}")
         return packed[..., :1], packed[..., 1:2]
