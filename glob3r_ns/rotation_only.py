@@ -20,7 +20,9 @@ length is the median of the pairs' ``f``.
 the origin (t = 0), the homographies' focal length with the principal point at the image centre
 and no distortion, and each point as a direction on the unit sphere (mean of its rays).
 ``handle_pure_rotation`` is the commands' policy: a pure rotation without ``--rotation-only`` is
-an error (no made-up baseline is written); with it, the rotation-only result.
+an error (no made-up baseline is written); with it, the rotation-only result. A camera that did
+not move at all (no pair turns by ``min_angle_deg``: a tripod, a static video) triangulates no
+point either, and is an error with or without ``--rotation-only``: its focal is unknown.
 """
 
 from __future__ import annotations
@@ -42,6 +44,8 @@ __all__ = [
 ]
 
 logger = logging.getLogger(__name__)
+
+_MIN_ANGLE_DEG = 2.0  # a pair turning less says nothing about a rotation (``check_pure_rotation``)
 
 
 class PureRotationError(RuntimeError):
@@ -188,7 +192,7 @@ def check_pure_rotation(
     max_pairs: int = 30,
     inlier_px: float = 1.5,
     min_inlier_fraction: float = 0.9,
-    min_angle_deg: float = 2.0,
+    min_angle_deg: float = _MIN_ANGLE_DEG,
     max_orthogonality_error: float = 0.01,
     min_fraction: float = 0.8,
 ) -> RotationCheck:
@@ -260,8 +264,20 @@ def rotation_only_reconstruction(recon: Reconstruction, focal: float) -> Reconst
 def handle_pure_rotation(result, rotation_only: bool, option: str, console=None):
     """The commands' policy on a ``PipelineResult``: unchanged when the camera moved; a
     PureRotationError (nothing written) for a pure rotation without ``rotation_only``; else the
-    rotation-only result (``rotation_only_reconstruction``). ``console`` prints the notes."""
+    rotation-only result (``rotation_only_reconstruction``). A reconstruction without a single
+    observation that is no pure rotation (the camera did not move) is a PureRotationError either
+    way. ``console`` prints the notes."""
     check = check_pure_rotation(result.reconstruction, result.images)
+    rec = result.reconstruction
+    if not check.pure_rotation and rec.tracks.num_observations == 0:
+        # a static camera (no pair even rotates) or motion too small for any triangulation
+        # angle: the poses rest on rotation averaging alone and nothing supports them
+        turned = "" if check.pairs_tested else f", and no two of them turn by {_MIN_ANGLE_DEG:g} deg or more"
+        raise PureRotationError(
+            f"no 3D point could be triangulated from the {rec.num_registered} registered images of "
+            f"{result.images.root}: the camera barely moved (no parallax{turned}), so neither positions "
+            "nor the focal length can be estimated; capture the scene while moving the camera"
+        )
     if not check.pure_rotation:
         if rotation_only and console is not None:
             console.print(

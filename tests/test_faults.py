@@ -503,6 +503,31 @@ def test_pure_rotation_warns_and_never_makes_up_a_baseline(tmp_path, capsys, mem
     _assert_consistent(out)
 
 
+def test_static_camera_is_an_error_with_or_without_rotation_only(tmp_path, capsys):
+    """Seven frames of a camera that never moved (one render, sensor noise added to each copy):
+    no pair has parallax or rotation, no point triangulates, and before the check the run
+    reported 7 of 7 registered with 0 points, a mean reprojection error of nan and exit 0."""
+    one = _render(tmp_path / "one", num_images=2)
+    image = cv2.imread(str(sorted(one.iterdir())[0]))
+    data = tmp_path / "tripod"
+    data.mkdir()
+    rng = np.random.default_rng(0)
+    for k in range(7):
+        noisy = np.clip(image + rng.normal(0.0, 3.0, image.shape), 0, 255).astype(np.uint8)
+        cv2.imwrite(str(data / f"frame_{k:03d}.png"), noisy)
+    inputs = _hashes(data)
+    for flags in ({}, {"rotation_only": True}):
+        out = tmp_path / f"out{len(flags)}"
+        assert _run(_g(out, data, depth=False, **flags)) == 1
+        err = capsys.readouterr().err
+        assert "no 3D point could be triangulated" in err and "barely moved" in err and str(data) in err, err
+        _no_internal_names(err)
+        assert not (out / "transforms.json").exists()
+        if out.exists():
+            _assert_consistent(out)
+    assert _hashes(data) == inputs
+
+
 def test_dense_sequence_with_near_zero_baselines(tmp_path, capsys):
     """16 orbit frames 1 degree apart: before the estimators were made to fail softly
     (``two_view``), one of these pairs killed the run with OpenCV's "!model.empty()" assertion
