@@ -659,10 +659,16 @@ def _check_result(ref: RefineResult, images: ImageSet, config: PipelineConfig) -
 
 
 def _with_shared_intrinsics(images: ImageSet, shared: bool) -> ImageSet:
+    """``images`` unchanged when cameras are shared, else with one camera per image: each
+    image's camera a copy of the one it had (its EXIF focal prior, its given intrinsics)."""
     if shared:
         return images
-    n = len(images)
-    return replace(images, camera_of_image=np.arange(n))
+    cams = images.camera_of_image
+    known = images.known_cameras
+    if known is not None:
+        known = replace(known, params=np.array(known.params[cams]), sizes=np.array(known.sizes[cams]))
+    priors = None if images.focal_priors is None else np.array(images.focal_priors[cams])
+    return replace(images, camera_of_image=np.arange(len(images)), known_cameras=known, focal_priors=priors)
 
 
 def run_pipeline(

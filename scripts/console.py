@@ -71,10 +71,14 @@ def camera_summary(result) -> str:
         source = "self-calibrated from the image pairs"
     if images.known_cameras is None:
         from_pairs = getattr(result, "focal_from_pairs", None)
-        if from_pairs is not None and not from_pairs[used].all():
-            # the pairs' F did not pin the focal down (forward motion, orbits): it started from the
-            # best of the focal hypotheses around 1.2 x the longer side
-            source = ("the best focal hypothesis (the image pairs do not determine it)" if not from_pairs[used].any()
+        exif = np.zeros(rec.cameras.num_cameras, dtype=bool)
+        if images.focal_priors is not None:
+            exif = np.isfinite(images.focal_priors)
+        # the pairs' F did not pin the focal down (forward motion, orbits) and no EXIF focal was
+        # the start: it started from the best of the focal hypotheses around 1.2 x the longer side
+        guessed = None if from_pairs is None else ~np.asarray(from_pairs, dtype=bool)[used] & ~exif[used]
+        if guessed is not None and guessed.any():
+            source = ("the best focal hypothesis (the image pairs do not determine it)" if guessed.all()
                       else source + ", else the best focal hypothesis")
         freed = getattr(result, "intrinsics_freed", ())
         source += "; then " + ("refined" if "focal" in freed else "held: the data do not determine it")

@@ -528,6 +528,35 @@ def test_static_camera_is_an_error_with_or_without_rotation_only(tmp_path, capsy
     assert _hashes(data) == inputs
 
 
+def test_one_camera_per_image_with_exif_focals(tmp_path, capsys):
+    """``--pipeline.no-shared-intrinsics`` on photos whose EXIF gives a focal: each image's camera
+    starts at its file's EXIF focal. Before, the per-camera EXIF priors (one camera) were indexed
+    by the new per-image cameras and the run died with an IndexError traceback."""
+    from PIL import Image
+
+    png = _render(tmp_path / "png", num_images=8)
+    true_f = render_scene(SyntheticConfig(**SMALL, num_images=8)).cameras.params[0, 0]
+    data = tmp_path / "photos"
+    data.mkdir()
+    for p in sorted(png.iterdir()):
+        exif = Image.Exif()
+        sub = exif.get_ifd(0x8769)
+        sub[0x920A], sub[0xA20E], sub[0xA210] = 4.0, true_f / 4.0, 4  # 4 mm at true_f / 4 px per mm
+        Image.open(p).convert("RGB").save(data / (p.stem + ".jpg"), exif=exif, quality=95)
+    inputs = _hashes(data)
+    out = tmp_path / "out"
+    pipeline = PipelineConfig(shared_intrinsics=False, depth=False)
+    code = _run(_g(out, data, depth=False, pipeline=pipeline))
+    text = capsys.readouterr()
+    assert code == 0, text.err
+    assert "Traceback" not in text.err
+    assert "8 cameras" in text.out and "start: EXIF for 8 of 8" in text.out and "hypothesis" not in text.out, text.out
+    meta = json.loads((out / "transforms.json").read_text())
+    focals = np.array([f.get("fl_x", meta.get("fl_x")) for f in meta["frames"]])
+    assert len(focals) == 8 and np.all(np.abs(focals / true_f - 1) < 0.05), focals
+    assert _hashes(data) == inputs
+
+
 def test_dense_sequence_with_near_zero_baselines(tmp_path, capsys):
     """16 orbit frames 1 degree apart: before the estimators were made to fail softly
     (``two_view``), one of these pairs killed the run with OpenCV's "!model.empty()" assertion
