@@ -508,7 +508,7 @@ def test_static_camera_is_an_error_with_or_without_rotation_only(tmp_path, capsy
     no pair has parallax or rotation, no point triangulates, and before the check the run
     reported 7 of 7 registered with 0 points, a mean reprojection error of nan and exit 0."""
     one = _render(tmp_path / "one", num_images=2)
-    image = cv2.imread(str(sorted(one.iterdir())[0]))
+    image = cv2.imread(str(min(one.iterdir())))
     data = tmp_path / "tripod"
     data.mkdir()
     rng = np.random.default_rng(0)
