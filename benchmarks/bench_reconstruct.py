@@ -85,6 +85,7 @@ def _worker(method: str, image_dir: Path) -> dict:
             info["loops"] = [res.loops.num_windows, len(res.loops.verified), len(res.loops.kept)]
         if getattr(res, "warnings", None):
             info["warnings"] = list(res.warnings)
+        info["diagnostics"] = {k: float(v) for k, v in res.diagnostics.items()}
     else:
         from glob3r_ns.evaluation.colmap_baseline import run_colmap
 
@@ -195,7 +196,7 @@ def main() -> None:
                 "seconds": r["seconds"],
                 "peak_mb": r["peak_mb"],
                 "stages": r["stages"],
-                **{k: r[k] for k in ("mode", "loops", "warnings") if k in r},
+                **{k: r[k] for k in ("mode", "loops", "warnings", "diagnostics") if k in r},
                 **{
                     k: getattr(m, k)
                     for k in ("num_registered", "num_images", "auc30", "auc5", "rra1", "rta1", "focal_error")

@@ -70,7 +70,9 @@ __all__ = [
     "decision_sample",
     "distortion_problem",
     "distortion_statistic",
+    "focal_split",
     "image_problems",
+    "per_image_cameras",
     "select_intrinsics",
 ]
 
@@ -311,6 +313,62 @@ def distortion_statistic(
     if not (np.isfinite(held.final_cost) and free.final_cost > 0 and n > 0):
         return np.inf, k * np.log(max(n, 2))
     return float(n * (held.final_cost - free.final_cost) / free.final_cost), float(k * np.log(n))
+
+
+def per_image_cameras(cameras: Cameras, camera_of_image: np.ndarray) -> Cameras:
+    """(N,) cameras, image i's a copy of its camera ``camera_of_image[i]`` (camera index = image index)."""
+    cams = np.asarray(camera_of_image)
+    return replace(cameras, params=np.array(cameras.params[cams]), sizes=np.array(cameras.sizes[cams]))
+
+
+def focal_split(ref: RefineResult, camera_of_image: np.ndarray, ba: BAConfig, max_iterations: int = 20):
+    """A proposal to split one camera of ``ref`` in two by its images' own focals, or None.
+
+    From ``ref`` each image gets a camera of its own and one adjustment (the focals free, the rest
+    of the intrinsics held, at most ``max_iterations`` iterations: it only proposes) gives each
+    registered image its own focal. Within each camera the images' log focals are sorted, and the
+    widest gap between neighbours is where a zoom (or a second lens of the same image size) would
+    split them; the camera with the widest gap is split there. Returns ``(camera_of_image, cameras,
+    gap)``: the new (N,) camera index (the upper group gets camera C), the C + 1 cameras (the new
+    one a copy of the split camera at the ratio of the groups' median focals) and the gap as a
+    ratio; None when no camera has two registered images. Whether to take the split is the
+    caller's test (``pipeline._focals_differ``): here the per-image focals also absorb each image's
+    own systematic errors (a rolling shutter: tum_fr1_rpy spreads 0.75-1.13x), so a gap proves
+    nothing by itself.
+    """
+    from glob3r_ns.bundle_adjustment import bundle_adjust
+
+    cams = np.asarray(camera_of_image)
+    reg = np.asarray(ref.poses.registered, bool)
+    counts = np.bincount(cams[reg], minlength=ref.cameras.num_cameras)
+    if counts.max(initial=0) < 2:
+        return None
+    own_ba = replace(ba, refine_focal=True, refine_principal_point=False, refine_distortion=False,
+                     max_iterations=max_iterations)
+    own = bundle_adjust(ref.poses, per_image_cameras(ref.cameras, cams), np.arange(cams.size), ref.points,
+                        ref.tracks, own_ba)
+    log_f = np.log(own.cameras.params[:, 0])
+    best = None
+    for c in np.flatnonzero(counts >= 2):
+        members = np.flatnonzero(reg & (cams == c))
+        if not np.isfinite(log_f[members]).all():
+            continue
+        values = np.sort(log_f[members])
+        k = int(np.argmax(np.diff(values)))
+        gap = float(values[k + 1] - values[k])
+        if best is None or gap > best[1]:
+            best = (int(c), gap, 0.5 * (values[k] + values[k + 1]))
+    if best is None:
+        return None
+    c, gap, cut = best
+    upper = (cams == c) & reg & (log_f > cut)
+    lower = (cams == c) & reg & ~upper
+    split = np.array(cams)
+    split[upper] = ref.cameras.num_cameras
+    params = np.concatenate([ref.cameras.params, ref.cameras.params[c : c + 1]])
+    params[-1, :2] *= float(np.exp(np.median(log_f[upper]) - np.median(log_f[lower])))
+    sizes = np.concatenate([ref.cameras.sizes, ref.cameras.sizes[c : c + 1]])
+    return split, replace(ref.cameras, params=params, sizes=sizes), float(np.expm1(gap))
 
 
 def _distortion_not_determined(ref: RefineResult, prior: Cameras, camera_of_image: np.ndarray, ba: BAConfig):

@@ -36,6 +36,7 @@ from glob3r_ns.intrinsics import (
     IntrinsicsConfig,
     camera_problems,
     decision_sample,
+    focal_split,
     image_problems,
     relative_poses_for_focal,
     select_intrinsics,
@@ -103,7 +104,10 @@ class PipelineConfig:
     camera_model: CameraModel = CameraModel.SIMPLE_RADIAL
     """Camera model refined by bundle adjustment (COLMAP names)."""
     shared_intrinsics: bool = True
-    """One camera for all images of the same size (True) or one camera per image (False)."""
+    """One camera for all images of the same size and EXIF focal (True) or one camera per image
+    (False). With True the refined reconstruction is checked for images of one camera that do not
+    share its focal (a zoom or two lenses of one image size, no EXIF focal: ``_focals_differ``);
+    where they do not, the run starts again with them as a camera of their own, and says so."""
     intrinsics: tuple[float, ...] | None = None
     """Known intrinsics of the original images: f cx cy, fx fy cx cy, or fx fy cx cy k1 k2 p1 p2.
     When given they are held fixed; when absent they are estimated."""
@@ -201,7 +205,9 @@ class PipelineResult:
     """Signs of a bad model: ``rotation_outlier_fraction`` (view-graph edges that rotation
     averaging rejects), ``observation_outlier_fraction`` (track observations that global
     positioning rejects), ``unconfirmed_view_fraction`` (registered views outside the largest group
-    that the pairs agreeing with the final model connect, ``view_graph.agreeing_groups``)."""
+    that the pairs agreeing with the final model connect, ``view_graph.agreeing_groups``);
+    ``focal_split_gain``: the relative change of inlier observations when one camera is split
+    in two by its images' own focals (``_focals_differ``; NaN where not tried)."""
     focal_from_pairs: np.ndarray | None = None
     """(C,) bool, whether the verified pairs determined each camera's start focal (else it started
     from the best focal hypothesis around the uninformed prior); None where the intrinsics were
@@ -297,6 +303,65 @@ def _with_principal_point(ref: RefineResult, camera_of_image: np.ndarray, ba: BA
         return ref
     error = np.linalg.norm(res.residuals, axis=1)
     return replace(ref, poses=res.poses, cameras=res.cameras, points=res.points, reprojection_error=error)
+
+
+def _focals_differ(
+    ref: RefineResult,
+    images: ImageSet,
+    tracks: Tracks,
+    points: np.ndarray,
+    ref_config: RefineConfig,
+    ba: BAConfig,
+    config: PipelineConfig,
+) -> tuple[float, tuple[ImageSet, str] | None]:
+    """``(gain, (images with one camera split in two, why))`` where the images of a camera do not
+    share one focal (a zoom, or two lenses of one image size, and no EXIF focal to tell them
+    apart), else ``(gain, None)``; gain: the split's relative change of inlier observations (NaN
+    when no camera has two registered images).
+
+    ``intrinsics.focal_split`` proposes the split (at the widest gap between the images' own
+    focals). It is taken as the intrinsics decision takes a freed parameter: refined with the two
+    focals free (from ``ref``'s poses and the positioning's ``tracks`` / ``points``, the distortion
+    and principal point held at ``ref``'s), it must keep more than ``1 + free_inlier_tolerance``
+    times the inlier observations of ``ref`` (the fit otherwise written) with plausible cameras.
+    One more focal buys a shared camera nothing: measured on the posed sets the split keeps
+    -0.5 to +0.3 % observations (a focal per image would keep up to +2.3 %, tum_fr1_rpy, whose
+    rolling shutter each image's focal absorbs); on herz-jesu frames whose every other one was
+    zoomed 1.4x, +17 %, at focals 686.7 / 965.3 px (true 689 / 965).
+    """
+    proposal = focal_split(ref, images.camera_of_image, ba)
+    if proposal is None:
+        return float("nan"), None
+    split, cameras, gap = proposal
+    two_ba = replace(ba, refine_focal=True, refine_principal_point=False, refine_distortion=False)
+    two = refine(ref.poses, cameras, split, points, tracks, replace(ref_config, ba=two_ba))
+    threshold = ref_config.max_error_px[-1] if ref_config.max_error_px else np.inf
+
+    def kept(r: RefineResult) -> int:
+        e = r.reprojection_error
+        return int(np.sum(np.isfinite(e) & (e <= threshold)))
+
+    n_ref, n_two = kept(ref), kept(two)
+    gain = n_two / max(n_ref, 1) - 1.0
+    tolerance = config.intrinsics_selection.free_inlier_tolerance
+    if camera_problems(two.cameras, config.intrinsics_selection) or not n_two > (1.0 + tolerance) * n_ref:
+        logger.info("one focal per camera: split at a gap of %.1f %% between the images' own focals, "
+                    "two focals keep %d inlier observations against %d", 100 * gap, n_two, n_ref)
+        return gain, None
+    new = cameras.num_cameras - 1
+    old = int(images.camera_of_image[np.flatnonzero(split == new)[0]])
+    priors = images.focal_priors
+    if priors is not None:
+        priors = np.append(priors, priors[old])
+    ratio = two.cameras.params[new, 0] / two.cameras.params[old, 0]
+    why = (
+        f"the images of a camera do not share one focal length (a zoom, or two lenses of one image size "
+        f"without EXIF focal): {int(np.sum(split == new))} of them at {ratio:.2f}x the focal of the other "
+        f"{int(np.sum(split == old))} keep {n_two} inlier observations against {n_ref} with one focal, so they "
+        "were reconstructed again as a camera of their own (--pipeline.no-shared-intrinsics gives every "
+        "image its own)"
+    )
+    return gain, (replace(images, camera_of_image=split, focal_priors=priors), why)
 
 
 def _with_fine_tracks(
@@ -671,6 +736,18 @@ def _with_shared_intrinsics(images: ImageSet, shared: bool) -> ImageSet:
     return replace(images, camera_of_image=np.arange(len(images)), known_cameras=known, focal_priors=priors)
 
 
+def _again_with_cameras(
+    images: ImageSet, why: str, config: PipelineConfig, progress, executor: Executor, first_s: float
+) -> PipelineResult:
+    """The pipeline again on ``images`` (one more camera: ``_focals_differ`` said why; that pass may
+    split another); its stage table starts with the seconds the pass before took."""
+    logger.warning(why)
+    before = int(images.camera_of_image.max())  # cameras of the pass before
+    result = _run_pipeline(images, config, progress, executor)
+    timings = {f"pass with {before} camera{'s' if before > 1 else ''}": first_s, **result.timings}
+    return replace(result, warnings=[why, *result.warnings], timings=timings)
+
+
 def run_pipeline(
     images: ImageSet,
     config: PipelineConfig = PipelineConfig(),
@@ -700,6 +777,7 @@ def run_pipeline(
 
 
 def _run_pipeline(images: ImageSet, config: PipelineConfig, progress, executor: Executor) -> PipelineResult:
+    t_start = time.perf_counter()
     stages = _Stages(progress)
     warnings: list[str] = []
     images = _with_shared_intrinsics(images, config.shared_intrinsics)
@@ -814,6 +892,7 @@ def _run_pipeline(images: ImageSet, config: PipelineConfig, progress, executor: 
             ref_config = replace(ref_config, ba=ba)
         inlier_tracks, kept = tracks.subset_with_index(pos.inlier_observations)
         decision = focal_from_pairs = None
+        split_gain = float("nan")  # the focal split's change of inlier observations (_focals_differ)
         if images.known_cameras is not None:
             ref = refine(
                 pos.poses, cameras, images.camera_of_image, pos.points[kept], inlier_tracks, ref_config
@@ -862,6 +941,12 @@ def _run_pipeline(images: ImageSet, config: PipelineConfig, progress, executor: 
                 ref = _with_principal_point(
                     ref, images.camera_of_image, ba_pp, config.principal_point_max_offset
                 )
+            if config.shared_intrinsics:  # do the images of each camera share its focal?
+                split_gain, differ = _focals_differ(
+                    ref, images, inlier_tracks, pos.points[kept], ref_config, ba_pp, config
+                )
+                if differ is not None:
+                    return _again_with_cameras(*differ, config, progress, executor, time.perf_counter() - t_start)
         if hasattr(frontend, "fine_tracks"):
             if images.known_cameras is not None:
                 ref = _with_fine_tracks(ref, frontend, images, ref_config, ref_config.ba, False, config)
@@ -941,6 +1026,7 @@ def _run_pipeline(images: ImageSet, config: PipelineConfig, progress, executor: 
     diagnostics, model_warnings = _model_checks(
         rot.outlier, pos.inlier_observations, [g.shape[0] for g in groups]
     )
+    diagnostics["focal_split_gain"] = split_gain
     return PipelineResult(
         recon,
         images,

@@ -20,6 +20,7 @@ from glob3r_ns.intrinsics import (
     camera_problems,
     decision_sample,
     distortion_problem,
+    focal_split,
     image_problems,
 )
 from glob3r_ns.pipeline import PipelineConfig, reconstruct
@@ -164,6 +165,69 @@ def test_forward_motion_focal_is_recovered_or_held_never_run_away(tmp_path):
     summary = camera_summary(result)
     assert "the best focal hypothesis (the image pairs do not determine it)" in summary, summary
     assert ("then held" in summary) == (abs(f / nearest - 1) < 1e-9), summary
+
+
+def test_focal_split_finds_the_images_that_zoomed():
+    """Exact scene, 0.5 px noise, every other image taken at 1.3x the focal: the proposal splits
+    the one camera into exactly those images and the others, the new camera at ~1.3x the focal."""
+    from types import SimpleNamespace
+
+    from glob3r_ns.geometry import project
+
+    sc = make_scene(12, 40, noise_px=0.0, seed=2)
+    tr = sc.tracks
+    X = np.einsum("oij,oj->oi", sc.poses.R[tr.image_ids], sc.points[tr.point_ids]) + sc.poses.t[tr.image_ids]
+    uv = np.zeros_like(tr.uv)
+    for i in range(12):
+        p = np.array(sc.cameras.params[0])
+        p[:2] *= 1.3 if i % 2 else 1.0
+        on = tr.image_ids == i
+        uv[on] = project(X[on], p)
+    uv += np.random.default_rng(3).normal(0.0, 0.5, uv.shape)
+    tracks = Tracks(tr.image_ids, tr.point_ids, uv, tr.confidence, tr.num_points)
+    ref = SimpleNamespace(poses=sc.poses, cameras=sc.cameras, points=sc.points, tracks=tracks)
+    split, cameras, gap = focal_split(ref, sc.camera_of_image, BAConfig())
+    np.testing.assert_array_equal(split, np.arange(12) % 2)
+    assert cameras.num_cameras == 2 and gap > 0.15
+    assert cameras.params[1, 0] / cameras.params[0, 0] == pytest.approx(1.3, rel=0.05)
+    # a camera for each image: nothing to split
+    each = replace(sc.cameras, params=np.repeat(sc.cameras.params, 12, 0), sizes=np.repeat(sc.cameras.sizes, 12, 0))
+    own = SimpleNamespace(poses=sc.poses, cameras=each, points=sc.points, tracks=tracks)
+    assert focal_split(own, np.arange(12), BAConfig()) is None
+
+
+def test_images_that_zoomed_get_a_camera_of_their_own(tmp_path):
+    """A synthetic orbit whose every other frame was zoomed 1.4x about the image centre (the same
+    image size, no EXIF): one shared focal cannot fit both. The run says so and starts again with
+    the zoomed frames as a second camera; its focal comes out 1.4x the other and the poses are
+    accurate (with one camera: AUC@30 0.89, RRA@1 0.47). The same frames unzoomed keep one camera."""
+    import cv2
+
+    scene = render_scene(SyntheticConfig(num_images=10, width=320, height=240, seed=1))
+    write_scene(scene, tmp_path / "plain")
+    zoomed = tmp_path / "zoomed"
+    zoomed.mkdir()
+    centre = (160.0 - 0.5, 120.0 - 0.5)  # OpenCV's pixel centres are at integers
+    for i, name in enumerate(scene.names):
+        im = scene.images[i]
+        if i % 2:
+            A = cv2.getRotationMatrix2D(centre, 0.0, 1.4)
+            im = cv2.warpAffine(im, A, (320, 240), flags=cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT)
+        cv2.imwrite(str(zoomed / name), cv2.cvtColor(im, cv2.COLOR_RGB2BGR))
+    gt = load_ground_truth(tmp_path / "plain" / "transforms.json")
+    plain = reconstruct(tmp_path / "plain" / "images", None, PipelineConfig(depth=False))
+    assert plain.reconstruction.cameras.num_cameras == 1
+    assert not any("do not share one focal" in w for w in plain.warnings)
+    result = reconstruct(zoomed, None, PipelineConfig(depth=False))
+    rec = result.reconstruction
+    assert any("do not share one focal" in w for w in result.warnings), result.warnings
+    assert rec.cameras.num_cameras == 2
+    np.testing.assert_array_equal(rec.camera_of_image, np.arange(10) % 2)
+    f = rec.cameras.params[:, 0]
+    assert abs(f[1] / f[0] / 1.4 - 1) < 0.02 and abs(f[0] / scene.cameras.params[0, 0] - 1) < 0.02, f
+    m = pose_metrics(rec.names, rec.poses, gt)
+    assert m.num_registered == 10 and m.auc30 > 0.97 and m.rra1 == 1.0, m
+    assert "pass with 1 camera" in result.timings
 
 
 def test_decision_sample_takes_whole_tracks_up_to_the_budget():
