@@ -329,9 +329,9 @@ def focal_split(ref: RefineResult, camera_of_image: np.ndarray, ba: BAConfig, ma
     registered image its own focal. Within each camera the images' log focals are sorted, and the
     widest gap between neighbours is where a zoom (or a second lens of the same image size) would
     split them; the camera with the widest gap is split there. Returns ``(camera_of_image, cameras,
-    gap)``: the new (N,) camera index (the upper group gets camera C), the C + 1 cameras (the new
-    one a copy of the split camera at the ratio of the groups' median focals) and the gap as a
-    ratio; None when no camera has two registered images. Whether to take the split is the
+    gap)``: the new (N,) camera index (the upper group gets camera C; unregistered images keep
+    their camera), the C + 1 cameras (the new one a copy of the split camera at the ratio of the
+    groups' median focals) and the gap as a ratio; None when no camera has two registered images. Whether to take the split is the
     caller's test (``pipeline._focals_differ``): here the per-image focals also absorb each image's
     own systematic errors (a rolling shutter: tum_fr1_rpy spreads 0.75-1.13x), so a gap proves
     nothing by itself.
