@@ -254,6 +254,20 @@ def user_message(text: str, copies: Path, data: Path, renamed: dict[str, str]) -
     return user_names(text, original)
 
 
+def ns_options(text: str) -> str:
+    """``text`` with the pipeline's options as ``glob3r-ns reconstruct`` spells them
+    (``--pipeline.window-mode``) spelled as this command does (``--window-mode``)."""
+    return text.replace("--pipeline.", "--")
+
+
+class _NsOptions(logging.Filter):
+    """Log records with ``ns_options`` applied to their message."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        record.msg, record.args = ns_options(record.getMessage()), ()
+        return True
+
+
 def user_names(text: str, original: dict[str, str]) -> str:
     """``text`` with the copies' names (``frame_00005.jpg``) replaced by the user's (``original``:
     copy name -> user's name)."""
@@ -351,6 +365,9 @@ class ProcessGlob3r:
     def main(self) -> int:
         """Run the command; the exit status (raises ProcessDataError on bad input; see ``_run``)."""
         logging.basicConfig(level=logging.INFO if self.verbose else logging.WARNING, format="%(message)s")
+        for handler in logging.getLogger().handlers:  # the pipeline's log lines name its options too
+            if not any(isinstance(f, _NsOptions) for f in handler.filters):
+                handler.addFilter(_NsOptions())
         if self.data is None:
             return demo_status(self._demo(), "ns-process-data glob3r")
         result, _export, _renamed = self.run(self.data)
@@ -405,7 +422,7 @@ class ProcessGlob3r:
                         message = str(err).replace(str(image_dir), f"the frames of {data}")
                     else:
                         message = user_message(str(err), image_dir, data, renamed)
-                    raise ProcessDataError(message) from err
+                    raise ProcessDataError(ns_options(message)) from err
                 timings.update(result.timings)
                 t0 = time.perf_counter()
                 export = export_reconstruction(
@@ -448,7 +465,7 @@ class ProcessGlob3r:
             CONSOLE.print(f"[yellow]Not registered (left out of transforms.json):[/yellow] {escape(names)}")
         for warning in result.warnings:
             # warnings name images by their copies' names (frame_00005.jpg): name the user's
-            CONSOLE.print(f"[yellow]Warning:[/yellow] {escape(user_names(warning, original))}")
+            CONSOLE.print(f"[yellow]Warning:[/yellow] {escape(ns_options(user_names(warning, original)))}")
         if export.skipped_depth:
             names = ", ".join(original.get(n, n) for n in export.skipped_depth)
             CONSOLE.print(f"[yellow]No dense depth (written as invalid):[/yellow] {escape(names)}")

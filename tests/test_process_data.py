@@ -82,6 +82,27 @@ def _cmd(out: Path, **kw) -> ProcessGlob3r:
 # ----------------------------------------------------------------------------- outputs
 
 
+def test_pipeline_messages_name_options_this_command_has():
+    """The pipeline's messages name glob3r-ns's options (``--pipeline.window-mode``); ns-process-data
+    glob3r prints them as its own (``--window-mode``, ``ns_options``), and every one so named exists
+    in both commands' --help (the committed snapshots, ``scripts/help``)."""
+    import re
+
+    from glob3r_ns.scripts.process_data import ns_options
+
+    root = Path(__file__).resolve().parents[1]
+    named = set()
+    for source in (root / "glob3r_ns").rglob("*.py"):
+        named |= set(re.findall(r"--pipeline\.([a-z0-9][a-z0-9.-]*[a-z0-9])", source.read_text()))
+    assert "no-shared-intrinsics" in named and "window-mode" in named
+    ours = (root / "scripts" / "help" / "glob3r-ns-reconstruct.txt").read_text()
+    theirs = (root / "scripts" / "help" / "ns-process-data-glob3r.txt").read_text()
+    for name in sorted(named):
+        assert f"--pipeline.{name}" in ours, name
+        assert ns_options(f"try --pipeline.{name} X") == f"try --{name} X"
+        assert f"--{name}" in theirs, name
+
+
 def test_outputs_like_ns_process_data_images(tmp_path, scene, monkeypatch):
     monkeypatch.setattr("glob3r_ns.pipeline.reconstruct", _fake_reconstruct(tmp_path / "s", with_depth=True))
     out = tmp_path / "out"
