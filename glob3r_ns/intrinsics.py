@@ -72,6 +72,7 @@ __all__ = [
     "distortion_statistic",
     "focal_split",
     "image_problems",
+    "kept_observations",
     "per_image_cameras",
     "select_intrinsics",
 ]
@@ -331,10 +332,10 @@ def focal_split(ref: RefineResult, camera_of_image: np.ndarray, ba: BAConfig, ma
     split them; the camera with the widest gap is split there. Returns ``(camera_of_image, cameras,
     gap)``: the new (N,) camera index (the upper group gets camera C; unregistered images keep
     their camera), the C + 1 cameras (the new one a copy of the split camera at the ratio of the
-    groups' median focals) and the gap as a ratio; None when no camera has two registered images. Whether to take the split is the
-    caller's test (``pipeline._focals_differ``): here the per-image focals also absorb each image's
-    own systematic errors (a rolling shutter: tum_fr1_rpy spreads 0.75-1.13x), so a gap proves
-    nothing by itself.
+    groups' median focals) and the gap as a ratio; None when no camera has two registered images.
+    Whether to take the split is the caller's test (``pipeline._focals_differ``): here the
+    per-image focals also absorb each image's own systematic errors (a rolling shutter:
+    tum_fr1_rpy spreads 0.75-1.13x), so a gap proves nothing by itself.
     """
     from glob3r_ns.bundle_adjustment import bundle_adjust
 
@@ -389,7 +390,7 @@ def _held(ba: BAConfig) -> BAConfig:
     return replace(ba, refine_focal=False, refine_principal_point=False, refine_distortion=False)
 
 
-def _kept(ref: RefineResult, threshold: float) -> int:
+def kept_observations(ref: RefineResult, threshold: float) -> int:
     """Observations of a refinement in registered images within ``threshold`` pixels."""
     e = ref.reprojection_error
     return int(np.sum(np.isfinite(e) & (e <= threshold)))
@@ -496,7 +497,7 @@ def select_intrinsics(
         if poses.registered.sum() < 2:
             return -1
         ref = refine(poses, cams, camera_of_image, points, tracks, score_config)
-        n = _kept(ref, threshold)
+        n = kept_observations(ref, threshold)
         kept[f"held at {cams.params[0, 0]:.1f} px"] = n
         if best is None or n > best[0]:
             best = (n, cams, ref, (poses, points, tracks))
@@ -515,7 +516,7 @@ def select_intrinsics(
     n_held, cams, held_ref, (poses, points, tracks) = best
     if len(factors) > 1:  # the hypothesis was scored without its final adjustment
         held_ref = refine(poses, cams, camera_of_image, points, tracks, held_config)
-        n_held = kept["held"] = _kept(held_ref, threshold)
+        n_held = kept["held"] = kept_observations(held_ref, threshold)
     ba = refine_config.ba
     trials = []
     if ba.refine_focal or ba.refine_distortion or ba.refine_principal_point:
@@ -525,7 +526,7 @@ def select_intrinsics(
     chosen, chosen_config, freed = held_ref, held_config, ()
     for name, cfg in trials:
         ref = refine(poses, cams, camera_of_image, points, tracks, cfg)
-        n = _kept(ref, threshold)
+        n = kept_observations(ref, threshold)
         kept[name] = n
         problems = camera_problems(ref.cameras, config)
         if problems:
@@ -573,7 +574,7 @@ def select_intrinsics(
                     + " -> ".join(f"{f[0]:.1f}" for f in path) + " px)"
                 )
                 continue
-            n = kept[name] = _kept(ref, threshold)
+            n = kept[name] = kept_observations(ref, threshold)
             if n < (1.0 - config.free_inlier_tolerance) * n_held:
                 reasons.append(f"{name} fit rejected at its fixed point: {n} inlier observations against {n_held} held")
                 continue
@@ -608,7 +609,7 @@ def select_intrinsics(
                 if not camera_problems(other.cameras, config):
                     notes.append(f"the free fit on all tracks not taken: {note}")
                     chosen, chosen_config, freed = other, focal_config, ("focal",)
-        kept["all tracks"] = _kept(chosen, threshold)
+        kept["all tracks"] = kept_observations(chosen, threshold)
     decision = IntrinsicsDecision(cams.params[:, 0].copy(), freed, kept, tuple(reasons), tuple(notes))
     log.info(
         "intrinsics: prior focal %s px, freed %s; inlier observations %s%s%s",

@@ -38,6 +38,8 @@ from glob3r_ns.intrinsics import (
     decision_sample,
     focal_split,
     image_problems,
+    kept_observations,
+    per_image_cameras,
     relative_poses_for_focal,
     select_intrinsics,
 )
@@ -325,9 +327,9 @@ def _focals_differ(
     and principal point held at ``ref``'s), it must keep more than ``1 + free_inlier_tolerance``
     times the inlier observations of ``ref`` (the fit otherwise written) with plausible cameras.
     One more focal buys a shared camera nothing: measured on the posed sets the split keeps
-    -0.5 to +0.3 % observations (a focal per image would keep up to +2.3 %, tum_fr1_rpy, whose
+    -4.0 to +0.4 % observations (a focal per image would keep up to +2.3 %, tum_fr1_rpy, whose
     rolling shutter each image's focal absorbs); on herz-jesu frames whose every other one was
-    zoomed 1.4x, +17 %, at focals 686.7 / 965.3 px (true 689 / 965).
+    zoomed 1.4x, +14 % (4801 against 4201), the second camera at 1.41x the first's focal.
     """
     proposal = focal_split(ref, images.camera_of_image, ba)
     if proposal is None:
@@ -336,12 +338,7 @@ def _focals_differ(
     two_ba = replace(ba, refine_focal=True, refine_principal_point=False, refine_distortion=False)
     two = refine(ref.poses, cameras, split, points, tracks, replace(ref_config, ba=two_ba))
     threshold = ref_config.max_error_px[-1] if ref_config.max_error_px else np.inf
-
-    def kept(r: RefineResult) -> int:
-        e = r.reprojection_error
-        return int(np.sum(np.isfinite(e) & (e <= threshold)))
-
-    n_ref, n_two = kept(ref), kept(two)
+    n_ref, n_two = kept_observations(ref, threshold), kept_observations(two, threshold)
     gain = n_two / max(n_ref, 1) - 1.0
     tolerance = config.intrinsics_selection.free_inlier_tolerance
     if camera_problems(two.cameras, config.intrinsics_selection) or not n_two > (1.0 + tolerance) * n_ref:
@@ -729,9 +726,7 @@ def _with_shared_intrinsics(images: ImageSet, shared: bool) -> ImageSet:
     if shared:
         return images
     cams = images.camera_of_image
-    known = images.known_cameras
-    if known is not None:
-        known = replace(known, params=np.array(known.params[cams]), sizes=np.array(known.sizes[cams]))
+    known = None if images.known_cameras is None else per_image_cameras(images.known_cameras, cams)
     priors = None if images.focal_priors is None else np.array(images.focal_priors[cams])
     return replace(images, camera_of_image=np.arange(len(images)), known_cameras=known, focal_priors=priors)
 
