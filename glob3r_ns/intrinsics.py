@@ -484,9 +484,13 @@ def select_intrinsics(
     from_pairs = np.broadcast_to(np.asarray(focal_from_pairs, dtype=bool), (cameras.num_cameras,))
     known = from_pairs | (False if informed_prior is None else np.asarray(informed_prior, dtype=bool))
     factors = (1.0,) if known.all() else config.focal_hypotheses
-    # scoring needs the inliers only: the first round's looser adjustment, no final one (the
-    # chosen hypothesis is refined again below, held and free)
+    # scoring several hypotheses needs their inliers only: the first round's looser adjustment, no
+    # final one (the chosen hypothesis is refined again below, held and free). A single one is the
+    # held fit itself: refined as the free fits are, so that their counts compare, and written
+    # when nothing is freed
     score_config = replace(held_config, max_error_px=held_config.max_error_px[:1], final_ba=False)
+    if len(factors) == 1:
+        score_config = held_config
 
     def score(factor: float) -> int:
         """Place and score one hypothesis (-1: it placed fewer than two images); keeps the best."""
@@ -514,7 +518,7 @@ def select_intrinsics(
             cameras.params[:, 0].copy(), (), kept, ("no focal hypothesis registered two images",)
         )
     n_held, cams, held_ref, (poses, points, tracks) = best
-    if len(factors) > 1:  # the hypothesis was scored without its final adjustment
+    if score_config != held_config:  # the hypothesis was scored without its later rounds
         held_ref = refine(poses, cams, camera_of_image, points, tracks, held_config)
         n_held = kept["held"] = kept_observations(held_ref, threshold)
     ba = refine_config.ba

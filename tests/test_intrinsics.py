@@ -313,6 +313,30 @@ def test_focal_hypotheses_and_fixed_point_only_for_cameras_the_pairs_left_undete
     np.testing.assert_allclose(both[:, 0] / cams.params[0, 0], IntrinsicsConfig().focal_hypotheses)
 
 
+def test_a_determined_focal_held_is_refined_as_fully_as_the_free_fits():
+    """With the focal from the pairs there is one hypothesis; the held fit is refined through every
+    round and the final adjustment, as the free fits it is compared with are, and it is what is
+    written when nothing is freed (a scoring round at 4 px alone was written, and its count was
+    compared with fully refined free fits)."""
+    from glob3r_ns.intrinsics import kept_observations, select_intrinsics
+
+    sc = make_scene(10, 40, noise_px=1.0, seed=5)
+    poses, cams, X = perturb(sc, seed=6)
+    held = RefineConfig(ba=replace(RefineConfig().ba, refine_focal=False, refine_distortion=False))
+    start = lambda c: (poses, X, sc.tracks)
+    ref, decision = select_intrinsics(start, cams, sc.camera_of_image, held, True)
+    full = refine(poses, cams, sc.camera_of_image, X, sc.tracks, held)
+    assert decision.freed == ()
+    assert ref.tracks.num_observations == full.tracks.num_observations
+    np.testing.assert_allclose(ref.reprojection_error, full.reprojection_error)
+    assert len(ref.rounds) == len(held.max_error_px) + 1  # every round and the final adjustment
+    assert list(decision.kept.values()) == [kept_observations(full, held.max_error_px[-1])]
+    # freed, the focal 2 % off is recovered: the free fit keeps as many inliers as the held one
+    ref, decision = select_intrinsics(start, cams, sc.camera_of_image, RefineConfig(), True)
+    assert "focal" in decision.freed, decision.reasons
+    assert abs(ref.cameras.params[0, 0] / sc.cameras.params[0, 0] - 1) < 0.005
+
+
 @pytest.mark.parametrize("prior_off", [1.0, 0.5])
 def test_focal_climb_places_fewer_hypotheses_and_chooses_what_scoring_all_does(prior_off):
     """The climb (``focal_search``) scores the prior and its neighbours, then goes on towards the
