@@ -5,6 +5,12 @@ whose outputs stay where they were made until read), with two implementations:
 
 - ``LocalExecutor`` runs ``fn`` on each item in this process, one after another (the default,
   and the plain reference path: the result of a stage never depends on which executor ran it).
+  A stage whose jobs spend their time in native code that releases the GIL and keep no shared
+  state (OpenCV's SIFT) says so with ``map(..., threaded=True)``: the local executor then runs
+  them on a pool of its ``threads`` (one per CPU this process may use), results still in item
+  order. COLMAP extracts features on every core the same way; on the 2-core CI machine two
+  threads extract tum_fr3's 17 images in 0.8 s against 1.5 s for OpenCV's own two threads on one
+  image at a time.
 - ``RayExecutor`` submits the items as Ray tasks, in batches of several items per task (Ray's
   cost per task is a few milliseconds; a batch keeps it a small fraction of the work), streams
   the results back in completion order (``ray.wait``) and assembles them in item order. Each
@@ -127,12 +133,15 @@ class Executor(Protocol):
         on_done: Callable[[int], None] | None = None,
         gpu: bool = False,
         batch: int | None = None,
+        threaded: bool = False,
     ) -> list[Any]:
         """``[fn(item) for item in items]``, in item order.
 
         describe: item -> text naming it in errors. on_done(k): k more items finished.
         gpu: the jobs want a GPU (Ray: one GPU per task when the cluster has GPUs).
-        batch: items per task (None: the executor's choice)."""
+        batch: items per task (None: the executor's choice).
+        threaded: ``fn`` is thread-safe and spends its time with the GIL released (native code):
+        a local executor may run the items on threads (Ray: no change, tasks are processes)."""
         ...
 
     def submit(
@@ -151,6 +160,15 @@ class Executor(Protocol):
     def close(self) -> None: ...
 
 
+def _run_noted(fn: Callable[[Any], Any], item: Any, describe: Callable[[Any], str] | None) -> Any:
+    """``fn(item)``; an exception gets a note naming the item (``describe``)."""
+    try:
+        return fn(item)
+    except Exception as exc:
+        exc.add_note(f"while running {_describe(describe, item)}")
+        raise
+
+
 def _describe(describe: Callable[[Any], str] | None, item: Any) -> str:
     if describe is None:
         return "a job"
@@ -161,33 +179,57 @@ def _describe(describe: Callable[[Any], str] | None, item: Any) -> str:
 
 
 class LocalExecutor:
-    """Every item in this process, in order (the reference path)."""
+    """Every item in this process, in order (the reference path); ``threaded`` maps on ``threads``
+    threads (module docstring)."""
 
     kind = "local"
 
-    def __init__(self) -> None:
+    def __init__(self, threads: int = 1) -> None:
+        if threads < 1:
+            raise ValueError(f"threads must be at least 1, not {threads}")
         self.stats = ExecutorStats()
+        self.threads = int(threads)
 
     def share(self, value: Any) -> Shared:
         return Ready(value)
 
-    def map(self, fn, items, *, describe=None, on_done=None, gpu=False, batch=None) -> list[Any]:
+    def map(
+        self, fn, items, *, describe=None, on_done=None, gpu=False, batch=None, threaded=False
+    ) -> list[Any]:
         t0 = time.perf_counter()
-        out = []
-        for item in items:
-            try:
-                out.append(fn(item))
-            except Exception as exc:
-                exc.add_note(f"while running {_describe(describe, item)}")
-                raise
-            if on_done is not None:
-                on_done(1)
+        items = list(items)
+        if threaded and self.threads > 1 and len(items) > 1:
+            out = self._map_threads(fn, items, describe, on_done)
+        else:
+            out = []
+            for item in items:
+                out.append(_run_noted(fn, item, describe))
+                if on_done is not None:
+                    on_done(1)
         dt = time.perf_counter() - t0
         self.stats.tasks += len(out)
         self.stats.items += len(out)
         self.stats.task_seconds += dt
         self.stats.map_seconds += dt
         return out
+
+    def _map_threads(self, fn, items: list, describe, on_done) -> list[Any]:
+        """``map`` on a pool of ``threads`` threads: results in item order, the first failure (in
+        item order) raised with its note; on any exception (Ctrl-C included) the items not
+        started are cancelled and the running ones (one job each) finish before it propagates."""
+        from concurrent.futures import ThreadPoolExecutor
+
+        pool = ThreadPoolExecutor(min(self.threads, len(items)), thread_name_prefix="glob3r-local")
+        try:
+            futures = [pool.submit(_run_noted, fn, item, describe) for item in items]
+            out = []
+            for future in futures:
+                out.append(future.result())
+                if on_done is not None:
+                    on_done(1)
+            return out
+        finally:
+            pool.shutdown(wait=True, cancel_futures=True)
 
     def submit(self, fn, item, *, describe=None, gpu=False, returns=1) -> list[Shared]:
         (out,) = self.map(fn, [item], describe=describe)  # run now: the reference path
@@ -355,7 +397,9 @@ class RayExecutor:
         slots = max(self.num_gpus if gpu and self.num_gpus else self.num_workers, 1)
         return max(self.min_batch, math.ceil(n / (slots * self.tasks_per_worker)))
 
-    def map(self, fn, items, *, describe=None, on_done=None, gpu=False, batch=None) -> list[Any]:
+    def map(
+        self, fn, items, *, describe=None, on_done=None, gpu=False, batch=None, threaded=False
+    ) -> list[Any]:
         ray = self._ray
         items = list(items)
         if not items:
@@ -423,13 +467,21 @@ def _names(items: list, describe) -> str:
     return names[0] if len(names) == 1 else f"a task of {len(names)} jobs ({'; '.join(names)})"
 
 
+def _usable_cpus() -> int:
+    """CPUs this process may run on (its affinity mask where the platform has one)."""
+    try:
+        return max(len(os.sched_getaffinity(0)), 1)
+    except AttributeError:  # macOS, Windows
+        return max(os.cpu_count() or 1, 1)
+
+
 def make_executor(
     kind: Literal["local", "ray"] = "local", address: str | None = None, num_cpus: int | None = None
 ) -> Executor:
     """The executor ``kind`` names (``ray``: connect to ``address``, or start a local runtime of
     ``num_cpus`` CPUs when it is None)."""
     if kind == "local":
-        return LocalExecutor()
+        return LocalExecutor(threads=_usable_cpus())
     if kind == "ray":
         return RayExecutor(address=address, num_cpus=num_cpus)
     raise ValueError(f"unknown executor {kind!r}: use 'local' or 'ray'")

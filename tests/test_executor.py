@@ -12,6 +12,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -130,12 +131,46 @@ def test_local_map_keeps_order_and_names_the_failed_item():
     assert "item 3 (window 7)" in "".join(err.value.__notes__)
 
 
-def test_frontend_with_an_executor_equals_the_reference_path(orbit):
-    """Batched features and pair verification (LocalExecutor) give the same windows as the
-    on-demand reference path, pair cache order included (self-calibration reads it)."""
+def _slow_thread(x: int) -> tuple[int, int]:
+    time.sleep(0.05 * (4 - x % 4))  # later items finish first
+    return x * x, threading.get_ident()
+
+
+def test_local_threads_keep_order_and_name_the_failed_item():
+    """``threaded=True`` runs the items on the executor's threads (more than one at a time),
+    results in item order, one ``on_done`` per item; a failure is raised with its note and the
+    items not started are never run; without ``threaded`` everything runs in the caller's thread."""
+    ex = LocalExecutor(threads=3)
+    done = []
+    out = ex.map(_slow_thread, range(8), on_done=done.append, threaded=True)
+    assert [v for v, _ in out] == [x * x for x in range(8)] and done == [1] * 8
+    assert len({t for _, t in out}) > 1 and threading.get_ident() not in {t for _, t in out}
+    assert {t for _, t in ex.map(_slow_thread, range(3))} == {threading.get_ident()}
+    ran = []
+
+    def fail_then_slow(x: int) -> int:
+        ran.append(x)
+        if x == 0:
+            raise ValueError("zero is not allowed")
+        time.sleep(0.05)
+        return x
+
+    with pytest.raises(ValueError, match="zero") as err:
+        ex.map(fail_then_slow, range(40), describe=lambda x: f"item {x}", threaded=True)
+    assert "item 0" in "".join(err.value.__notes__)
+    assert len(ran) < 40  # the pending items were cancelled
+    with pytest.raises(ValueError, match="at least 1"):
+        LocalExecutor(threads=0)
+
+
+@pytest.mark.parametrize("threads", [1, 2])
+def test_frontend_with_an_executor_equals_the_reference_path(orbit, threads):
+    """Batched features (on ``threads`` threads) and pair verification (LocalExecutor) give the
+    same windows as the on-demand reference path, pair cache order included (self-calibration
+    reads it)."""
     images = load_images(orbit, PipelineConfig())
     plan = plan_windows(len(images), images.ordered, "auto", 8, None, 80)
-    ref, fast = ClassicalFrontend(), ClassicalFrontend(executor=LocalExecutor())
+    ref, fast = ClassicalFrontend(), ClassicalFrontend(executor=LocalExecutor(threads))
     keys: tuple[int, ...] = ()
     for window in plan.windows:
         a, b = ref.predict(images, window, keys), fast.predict(images, window, keys)

@@ -66,6 +66,7 @@ from __future__ import annotations
 
 import functools
 import logging
+import threading
 from dataclasses import dataclass, replace
 from typing import Literal
 
@@ -294,7 +295,9 @@ def _parallax_deg(R: np.ndarray, xi: np.ndarray, xj: np.ndarray) -> np.ndarray:
     return np.degrees(np.arccos(np.clip(np.sum((ri @ R.T) * rj, 1), -1.0, 1.0)))
 
 
-_SIFT: dict[tuple[int, float], cv2.SIFT] = {}
+_SIFT = threading.local()
+"""Per thread (``Executor.map(threaded=True)`` extracts on several): (max features, contrast
+threshold) -> an OpenCV SIFT detector, which is not safe to share between threads."""
 
 
 def _copy_size(w: int, h: int, side: int) -> tuple[int, int]:
@@ -307,10 +310,11 @@ def _detect(grey: np.ndarray, config: ClassicalFrontendConfig) -> tuple[list, np
     """OpenCV SIFT keypoints and descriptors of a grey image's textured box (``_textured_box``),
     and the box's offset (x0, y0) in the image."""
     key = (config.max_features, config.contrast_threshold)
-    if key not in _SIFT:
-        _SIFT[key] = cv2.SIFT_create(nfeatures=key[0], contrastThreshold=key[1])
+    detectors = _SIFT.__dict__.setdefault("detectors", {})
+    if key not in detectors:
+        detectors[key] = cv2.SIFT_create(nfeatures=key[0], contrastThreshold=key[1])
     x0, y0, x1, y1 = _textured_box(grey)
-    kps, desc = _SIFT[key].detectAndCompute(np.ascontiguousarray(grey[y0:y1, x0:x1]), None)
+    kps, desc = detectors[key].detectAndCompute(np.ascontiguousarray(grey[y0:y1, x0:x1]), None)
     return kps, desc, (x0, y0)
 
 
@@ -578,6 +582,7 @@ class ClassicalFrontend:
             functools.partial(_features_job, self.config),
             [(f, self._shared_image(images, f)) for f in todo],
             describe=lambda item: f"SIFT features of image {names[item[0]]}{where}",
+            threaded=True,  # OpenCV's SIFT releases the GIL; one detector per thread (_SIFT)
         )
         for f, (uv, desc) in zip(todo, out, strict=True):
             self._set_features(f, uv, desc)
