@@ -8,9 +8,9 @@ whose outputs stay where they were made until read), with two implementations:
   A stage whose jobs spend their time in native code that releases the GIL and keep no shared
   state (OpenCV's SIFT) says so with ``map(..., threaded=True)``: the local executor then runs
   them on a pool of its ``threads`` (one per CPU this process may use), results still in item
-  order. COLMAP extracts features on every core the same way; on the 2-core CI machine two
-  threads extract tum_fr3's 17 images in 0.8 s against 1.5 s for OpenCV's own two threads on one
-  image at a time.
+  order. COLMAP extracts features on every core the same way. On the 2-core CI machine OpenCV's
+  own two threads on one image at a time take 1.47 s for tum_fr3's 17 images at 640 px, two
+  threads of one image each 0.75 s (the frontend stage of a run: 1.96 -> 1.5 s).
 - ``RayExecutor`` submits the items as Ray tasks, in batches of several items per task (Ray's
   cost per task is a few milliseconds; a batch keeps it a small fraction of the work), streams
   the results back in completion order (``ray.wait``) and assembles them in item order. Each
