@@ -70,6 +70,7 @@ __all__ = [
     "decision_sample",
     "distortion_problem",
     "distortion_statistic",
+    "focal_only",
     "focal_split",
     "image_problems",
     "kept_observations",
@@ -344,8 +345,7 @@ def focal_split(ref: RefineResult, camera_of_image: np.ndarray, ba: BAConfig, ma
     counts = np.bincount(cams[reg], minlength=ref.cameras.num_cameras)
     if counts.max(initial=0) < 2:
         return None
-    own_ba = replace(ba, refine_focal=True, refine_principal_point=False, refine_distortion=False,
-                     max_iterations=max_iterations)
+    own_ba = replace(focal_only(ba), max_iterations=max_iterations)
     own = bundle_adjust(ref.poses, per_image_cameras(ref.cameras, cams), np.arange(cams.size), ref.points,
                         ref.tracks, own_ba)
     log_f = np.log(own.cameras.params[:, 0])
@@ -388,6 +388,12 @@ def _distortion_not_determined(ref: RefineResult, prior: Cameras, camera_of_imag
 
 def _held(ba: BAConfig) -> BAConfig:
     return replace(ba, refine_focal=False, refine_principal_point=False, refine_distortion=False)
+
+
+def focal_only(ba: BAConfig) -> BAConfig:
+    """``ba`` with the focals free and the principal point and distortion held (the zoom check:
+    ``focal_split`` proposes with it and ``pipeline._focals_differ`` tests the proposal with it)."""
+    return replace(ba, refine_focal=True, refine_principal_point=False, refine_distortion=False)
 
 
 def kept_observations(ref: RefineResult, threshold: float) -> int:
@@ -474,7 +480,7 @@ def select_intrinsics(
     if config.distortion_criterion not in ("bic", "inliers"):
         raise ValueError(f"unknown distortion_criterion {config.distortion_criterion!r}; use 'bic' or 'inliers'")
     decide = start if start_sample is None else start_sample
-    threshold = float(refine_config.max_error_px[-1]) if refine_config.max_error_px else np.inf
+    threshold = refine_config.last_threshold
     held_config = replace(refine_config, ba=_held(refine_config.ba))
     kept: dict[str, int] = {}
     reasons: list[str] = []
@@ -488,9 +494,10 @@ def select_intrinsics(
     # final one (the chosen hypothesis is refined again below, held and free). A single one is the
     # held fit itself: refined as the free fits are, so that their counts compare, and written
     # when nothing is freed
-    score_config = replace(held_config, max_error_px=held_config.max_error_px[:1], final_ba=False)
     if len(factors) == 1:
         score_config = held_config
+    else:
+        score_config = replace(held_config, max_error_px=held_config.max_error_px[:1], final_ba=False)
 
     def score(factor: float) -> int:
         """Place and score one hypothesis (-1: it placed fewer than two images); keeps the best."""
@@ -518,7 +525,7 @@ def select_intrinsics(
             cameras.params[:, 0].copy(), (), kept, ("no focal hypothesis registered two images",)
         )
     n_held, cams, held_ref, (poses, points, tracks) = best
-    if score_config != held_config:  # the hypothesis was scored without its later rounds
+    if len(factors) > 1:  # the hypothesis was scored without its later rounds
         held_ref = refine(poses, cams, camera_of_image, points, tracks, held_config)
         n_held = kept["held"] = kept_observations(held_ref, threshold)
     ba = refine_config.ba

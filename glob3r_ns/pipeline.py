@@ -36,6 +36,7 @@ from glob3r_ns.intrinsics import (
     IntrinsicsConfig,
     camera_problems,
     decision_sample,
+    focal_only,
     focal_split,
     image_problems,
     kept_observations,
@@ -335,9 +336,8 @@ def _focals_differ(
     if proposal is None:
         return float("nan"), None
     split, cameras, gap = proposal
-    two_ba = replace(ba, refine_focal=True, refine_principal_point=False, refine_distortion=False)
-    two = refine(ref.poses, cameras, split, points, tracks, replace(ref_config, ba=two_ba))
-    threshold = ref_config.max_error_px[-1] if ref_config.max_error_px else np.inf
+    two = refine(ref.poses, cameras, split, points, tracks, replace(ref_config, ba=focal_only(ba)))
+    threshold = ref_config.last_threshold
     n_ref, n_two = kept_observations(ref, threshold), kept_observations(two, threshold)
     gain = n_two / max(n_ref, 1) - 1.0
     tolerance = config.intrinsics_selection.free_inlier_tolerance
@@ -529,7 +529,7 @@ def _unregister_unsupported(ref: RefineResult, images: ImageSet, config: Pipelin
         # minimum): the poses are rotation averaging's alone and there is nothing to check them by
         logger.warning("no 3D point survived refinement: the poses rest on rotation averaging alone")
         return ref, {}
-    threshold = config.refinement.max_error_px[-1] if config.refinement.max_error_px else np.inf
+    threshold = config.refinement.last_threshold
     e = ref.reprojection_error
     inlier = np.isfinite(e) & (e <= threshold)
     lost = image_problems(

@@ -58,6 +58,12 @@ class RefineConfig:
     filter_function_tolerance: float = 1e-4
     """Relative cost-change stopping tolerance of the adjustments before filtering (at least ``ba``'s)."""
 
+    @property
+    def last_threshold(self) -> float:
+        """The last round's threshold (pixels; inf without rounds): an observation within it is an
+        inlier of the refined result."""
+        return float(self.max_error_px[-1]) if self.max_error_px else float("inf")
+
 
 @dataclass(frozen=True)
 class RefineResult:
