@@ -138,8 +138,8 @@ class PipelineConfig:
     pixels off centre); the guard keeps weakly constrained problems (a short orbit of small
     images) from trading focal and principal point for a wrong solution."""
     principal_point_max_offset: float = 0.05
-    """Largest accepted principal-point offset from the image centre, as a fraction of the longer
-    image side."""
+    """Largest accepted principal-point offset from the image centre on each axis, as a fraction of
+    the image's size on that axis (the posed sets' true offsets are 0-1.6 %)."""
     depth: bool = True
     """Compute dense depth + confidence for every registered image (multi-view stereo, or the
     learned frontend's depth aligned and checked) and write it (depth/, confidence/, dense_pc.ply)."""
@@ -289,8 +289,17 @@ def _point_colors(images: ImageSet, tracks: Tracks) -> np.ndarray:
 
 
 def _with_principal_point(ref: RefineResult, camera_of_image: np.ndarray, ba: BAConfig, max_offset: float):
-    """``ref`` after one more BA with the principal point free, if the principal point stays
-    within ``max_offset`` * longer side of the image centre; else ``ref`` unchanged."""
+    """``ref`` after one more BA with the principal point free, if on each axis the principal
+    point stays within ``max_offset`` times that axis's image size of the image centre; else
+    ``ref`` unchanged.
+
+    Per axis, not per longer side: on a wide image a principal point allowed 5 % of the width
+    vertically sits 17 % of the height off centre (1024x309). Over forward motion the principal
+    point trades against the cameras' pitch and yaw, which a shared offset turns by the same angle
+    (a rotation of the world about the camera, all but a gauge): measured on
+    ``kitti_short_straight`` with a 760 px SIFT copy, where k1 = 0.026 was freed, the principal
+    point went from the centre (512, 154.5) to (538, 197) (truth (502.6, 152.8)), 4.1 % of the
+    width but 14 % of the height, and AUC@5 fell from 0.81 to 0.002."""
     res = bundle_adjust(
         ref.poses,
         ref.cameras,
@@ -300,7 +309,7 @@ def _with_principal_point(ref: RefineResult, camera_of_image: np.ndarray, ba: BA
         replace(ba, refine_principal_point=True),
     )
     sizes = ref.cameras.sizes.astype(np.float64)
-    offset = np.abs(res.cameras.params[:, 2:4] - sizes / 2.0).max(1) / sizes.max(1)
+    offset = (np.abs(res.cameras.params[:, 2:4] - sizes / 2.0) / sizes).max(1)  # (C,) largest per axis
     if not (np.all(offset < max_offset) and res.final_cost <= res.initial_cost):
         logger.info("principal point not refined: offset %s of the image size", np.round(offset, 3))
         return ref
@@ -327,6 +336,7 @@ def _focals_differ(
     focals free (from ``ref``'s poses and the positioning's ``tracks`` / ``points``, the distortion
     and principal point held at ``ref``'s), it must keep more than ``1 + free_inlier_tolerance``
     times the inlier observations of ``ref`` (the fit otherwise written) with plausible cameras.
+    The two focals must also differ by more than ``max_focal_spread`` (a zoom, not one lens).
     One more focal buys a shared camera nothing: measured on the posed sets the split keeps
     -4.0 to +0.4 % observations (a focal per image would keep up to +2.3 %, tum_fr1_rpy, whose
     rolling shutter each image's focal absorbs); on herz-jesu frames whose every other one was
@@ -341,16 +351,20 @@ def _focals_differ(
     n_ref, n_two = kept_observations(ref, threshold), kept_observations(two, threshold)
     gain = n_two / max(n_ref, 1) - 1.0
     tolerance = config.intrinsics_selection.free_inlier_tolerance
-    if camera_problems(two.cameras, config.intrinsics_selection) or not n_two > (1.0 + tolerance) * n_ref:
-        logger.info("one focal per camera: split at a gap of %.1f %% between the images' own focals, "
-                    "two focals keep %d inlier observations against %d", 100 * gap, n_two, n_ref)
-        return gain, None
     new = cameras.num_cameras - 1
     old = int(images.camera_of_image[np.flatnonzero(split == new)[0]])
+    ratio = two.cameras.params[new, 0] / two.cameras.params[old, 0]
+    # two focals that agree within the precision a freed focal is resolved to (the fixed-point
+    # check's spread) are one lens: the extra observations are the extra freedom's, not a zoom's
+    # (measured on kitti_short_straight with a 760 px SIFT copy: 5 of 51 frames at 1.00x, +2.2 %)
+    same = not abs(np.log(ratio)) > config.intrinsics_selection.max_focal_spread
+    if same or camera_problems(two.cameras, config.intrinsics_selection) or not n_two > (1.0 + tolerance) * n_ref:
+        logger.info("one focal per camera: split at a gap of %.1f %% between the images' own focals, "
+                    "two focals (%.3fx) keep %d inlier observations against %d", 100 * gap, ratio, n_two, n_ref)
+        return gain, None
     priors = images.focal_priors
     if priors is not None:
         priors = np.append(priors, priors[old])
-    ratio = two.cameras.params[new, 0] / two.cameras.params[old, 0]
     why = (
         f"the images of a camera do not share one focal length (a zoom, or two lenses of one image size "
         f"without EXIF focal): {int(np.sum(split == new))} of them at {ratio:.2f}x the focal of the other "

@@ -449,3 +449,77 @@ def test_distortion_is_freed_only_where_the_data_determine_it(seed):
             start, cams, sc.camera_of_image, config, True, IntrinsicsConfig(distortion_criterion="inliers")
         )
         assert plain.freed == ("focal", "distortion")
+
+
+@pytest.mark.parametrize("axis,fraction,taken", [(0, 0.03, True), (1, 0.03, True), (1, 0.06, False)])
+def test_principal_point_is_freed_only_within_the_bound_of_each_axis(axis, fraction, taken):
+    """640x480 orbit whose true principal point sits ``fraction`` of that axis's size off centre
+    (every observation shifted by it), refined with it held at the centre: freeing it finds it
+    where it stays within 5 % of its own axis, and is refused at 6 % of the height (28.8 px, 4.5 %
+    of the width: the bound once divided by the longer side and took it)."""
+    from glob3r_ns.pipeline import _with_principal_point
+    from glob3r_ns.refinement import RefineResult
+
+    sc = make_scene(12, 40, noise_px=0.3, seed=4)
+    shift = np.zeros(2)
+    shift[axis] = fraction * sc.cameras.sizes[0, axis]
+    tr = sc.tracks
+    tracks = Tracks(tr.image_ids, tr.point_ids, tr.uv + shift, tr.confidence, tr.num_points)
+    held = bundle_adjust(sc.poses, sc.cameras, sc.camera_of_image, sc.points, tracks, BAConfig())
+    error = np.linalg.norm(held.residuals, axis=1)
+    ref = RefineResult(held.poses, held.cameras, held.points, tracks, error, np.arange(tracks.num_points), [held])
+    out = _with_principal_point(ref, sc.camera_of_image, BAConfig(), 0.05)
+    centre = sc.cameras.sizes[0] / 2.0
+    if taken:
+        np.testing.assert_allclose(out.cameras.params[0, 2:4], centre + shift, atol=1.0)
+        assert np.median(out.reprojection_error) < np.median(ref.reprojection_error)
+    else:
+        assert out is ref
+        np.testing.assert_array_equal(out.cameras.params[0, 2:4], centre)
+
+
+@pytest.mark.parametrize("zoom", [1.0, 1.3])
+def test_a_camera_is_split_only_where_its_two_focals_differ(zoom, monkeypatch):
+    """The zoom check's split is taken where the images' focals differ (every other image at
+    1.3x), never where the two refined focals agree (one lens), even when the split fit is credited
+    with 5 % more inlier observations (which the extra freedom can buy: kitti_short_straight with
+    a 760 px SIFT copy once split 5 frames off at 1.00x for +2.2 %)."""
+    from glob3r_ns import pipeline
+    from glob3r_ns.geometry import project
+    from glob3r_ns.types import ImageSet
+
+    sc = make_scene(12, 40, noise_px=0.0, seed=2)
+    tr = sc.tracks
+    X = np.einsum("oij,oj->oi", sc.poses.R[tr.image_ids], sc.points[tr.point_ids]) + sc.poses.t[tr.image_ids]
+    uv = np.zeros_like(tr.uv)
+    for i in range(12):
+        p = np.array(sc.cameras.params[0])
+        p[:2] *= zoom if i % 2 else 1.0
+        on = tr.image_ids == i
+        uv[on] = project(X[on], p)
+    uv += np.random.default_rng(3).normal(0.0, 0.5, uv.shape)
+    tracks = Tracks(tr.image_ids, tr.point_ids, uv, tr.confidence, tr.num_points)
+    config = PipelineConfig(depth=False)
+    ref = refine(sc.poses, sc.cameras, sc.camera_of_image, sc.points, tracks, config.refinement)
+    counted = pipeline.kept_observations
+    monkeypatch.setattr(
+        pipeline, "kept_observations",
+        lambda r, t: int(counted(r, t) * (1.05 if r.cameras.num_cameras == 2 else 1.0)),
+    )
+    images = ImageSet(
+        images=[np.zeros((480, 640, 3), np.uint8)] * 12,
+        names=[f"frame_{i}.png" for i in range(12)],
+        root=Path("."),
+        camera_of_image=np.zeros(12, np.int64),
+        original_sizes=np.array([[640, 480]] * 12),
+        scales=np.ones(12),
+        ordered=True,
+    )
+    gain, split = pipeline._focals_differ(ref, images, tracks, sc.points, config.refinement, config.refinement.ba, config)
+    assert gain >= 0.04
+    if zoom == 1.0:
+        assert split is None
+    else:
+        assert split is not None and "1.30x" in split[1]
+        np.testing.assert_array_equal(split[0].camera_of_image, np.arange(12) % 2)
+
