@@ -23,7 +23,10 @@ the modules it imports lazily inside its timed run (``make setup`` compiles the 
 Dense depth is not computed for ours here (COLMAP computes none either).
 
 Scores: registration, AUC@30 and AUC@5 (max of relative-rotation and translation-direction error
-over all pairs, unregistered images counting as failures), RRA@1, RTA@1, focal error. Ends with
+over all pairs, unregistered images counting as failures), RRA@1, RTA@1, focal error, and for ours
+the focal's formal standard deviation (``intrinsics.focal_uncertainty``: the profile of our final
+adjustment's cost, computed after the clock stops and after peak memory is read; "flat" where the
+data do not fix the focal to 16 %): a focal error within a few sigma of COLMAP's is a tie. Ends with
 ratios against COLMAP measured in the same run, and flags a mode that collapses (AUC@30 below 0.9
 of the better COLMAP) without the run itself saying so (exit status or warnings).
 """
@@ -76,6 +79,7 @@ def _worker(method: str, image_dir: Path) -> dict:
         t0 = time.perf_counter()
         res = reconstruct(image_dir, None, config)
         seconds = time.perf_counter() - t0
+        peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
         rec = res.reconstruction
         names, poses = rec.names, rec.poses
         focal = (rec.cameras.params[rec.camera_of_image, 0] / res.images.scales).tolist()
@@ -86,6 +90,13 @@ def _worker(method: str, image_dir: Path) -> dict:
         if getattr(res, "warnings", None):
             info["warnings"] = list(res.warnings)
         info["diagnostics"] = {k: float(v) for k, v in res.diagnostics.items()}
+        # how well the data fix the focal (after the clock: not part of the run's time)
+        from glob3r_ns.intrinsics import focal_uncertainty
+
+        if rec.num_registered >= 2:
+            sigma = focal_uncertainty(rec.poses, rec.cameras, rec.camera_of_image, rec.points, rec.tracks,
+                                      config.refinement.ba)
+            info["focal_sigma"] = sigma if np.isfinite(sigma) else None
     else:
         from glob3r_ns.evaluation.colmap_baseline import run_colmap
 
@@ -93,6 +104,7 @@ def _worker(method: str, image_dir: Path) -> dict:
             t0 = time.perf_counter()
             r = run_colmap(image_dir, Path(tmp), "incremental" if method == "colmap" else "global", num_threads=2)
             seconds = time.perf_counter() - t0
+        peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
         names, poses = r.names, r.poses
         focal = r.cameras.params[r.camera_of_image, 0].tolist()
         stages = r.timings
@@ -104,7 +116,7 @@ def _worker(method: str, image_dir: Path) -> dict:
         "focal": focal,
         "seconds": seconds,
         "stages": stages,
-        "peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+        "peak_mb": peak_mb,
         **info,
     }
 
@@ -171,7 +183,7 @@ def main() -> None:
     rows = []
     header = (
         f"{'set':<26}{'method':<16}{'mode':<11}{'reg':>8}{'AUC@30':>8}{'AUC@5':>7}{'RRA@1':>7}{'RTA@1':>7}"
-        f"{'focal%':>8}{'sec':>8}{'MB':>7}  loops (windows/verified/kept)"
+        f"{'focal%':>8}{'+-sig%':>8}{'sec':>8}{'MB':>7}  loops (windows/verified/kept)"
     )
     print(header)
     print("-" * len(header), flush=True)
@@ -196,7 +208,7 @@ def main() -> None:
                 "seconds": r["seconds"],
                 "peak_mb": r["peak_mb"],
                 "stages": r["stages"],
-                **{k: r[k] for k in ("mode", "loops", "warnings", "diagnostics") if k in r},
+                **{k: r[k] for k in ("mode", "loops", "warnings", "diagnostics", "focal_sigma") if k in r},
                 **{
                     k: getattr(m, k)
                     for k in ("num_registered", "num_images", "auc30", "auc5", "rra1", "rta1", "focal_error")
@@ -204,9 +216,10 @@ def main() -> None:
             }
             rows.append(row)
             loops = "/".join(map(str, r["loops"])) if "loops" in r else ""
+            sig = "" if "focal_sigma" not in r else ("flat" if r["focal_sigma"] is None else f"{100 * r['focal_sigma']:.2f}")
             print(
                 f"{key:<26}{method:<16}{r.get('mode', ''):<11}{m.num_registered:>4}/{m.num_images:<3}"
-                f"{m.auc30:>8.3f}{m.auc5:>7.3f}{m.rra1:>7.3f}{m.rta1:>7.3f}{100 * m.focal_error:>8.2f}"
+                f"{m.auc30:>8.3f}{m.auc5:>7.3f}{m.rra1:>7.3f}{m.rta1:>7.3f}{100 * m.focal_error:>8.2f}{sig:>8}"
                 f"{r['seconds']:>8.1f}{r['peak_mb']:>7.0f}  {loops}",
                 flush=True,
             )
@@ -230,7 +243,7 @@ def print_ratios(rows: list[dict], sets: list[str]) -> None:
         best = max((by[m]["auc30"] for m in ("colmap", "glomap") if m in by), default=float("nan"))
         parts = []
         for method in OURS:
-            if method not in by:
+            if method not in by or not np.isfinite(best):  # no COLMAP method in this run: no ratio
                 continue
             auc = by[method]["auc30"]
             flag = ""
@@ -246,8 +259,13 @@ def print_ratios(rows: list[dict], sets: list[str]) -> None:
         if "ours" in by and "focal_error" in by["ours"]:
             colmap_focal = [by[m]["focal_error"] for m in ("colmap", "glomap") if "focal_error" in by.get(m, {})]
             if colmap_focal:
-                parts.append(f"focal err ours {100 * by['ours']['focal_error']:.2f}% / COLMAP {100 * min(colmap_focal):.2f}%")
-        print(f"ratios {key} | " + " | ".join(parts))
+                sigma = by["ours"].get("focal_sigma", float("nan"))
+                sig = "flat" if sigma is None else f"{100 * sigma:.2f}%"
+                parts.append(
+                    f"focal err ours {100 * by['ours']['focal_error']:.2f}% (sigma {sig}) / COLMAP {100 * min(colmap_focal):.2f}%"
+                )
+        if parts:
+            print(f"ratios {key} | " + " | ".join(parts))
 
 
 if __name__ == "__main__":

@@ -72,6 +72,7 @@ __all__ = [
     "distortion_statistic",
     "focal_only",
     "focal_split",
+    "focal_uncertainty",
     "image_problems",
     "kept_observations",
     "per_image_cameras",
@@ -315,6 +316,58 @@ def distortion_statistic(
     if not (np.isfinite(held.final_cost) and free.final_cost > 0 and n > 0):
         return np.inf, k * np.log(max(n, 2))
     return float(n * (held.final_cost - free.final_cost) / free.final_cost), float(k * np.log(n))
+
+
+def focal_uncertainty(
+    poses: Poses,
+    cameras: Cameras,
+    camera_of_image: np.ndarray,
+    points: np.ndarray,
+    tracks: Tracks,
+    ba: BAConfig,
+    camera: int = 0,
+    target: float = 9.0,
+    max_step: float = 0.16,
+) -> float:
+    """Relative standard deviation of one camera's focal, from the profile of the adjustment's cost.
+
+    The focal of ``camera`` is scaled by ``1 +- step`` and held while poses and points are adjusted
+    again on the same observations (``ba`` with the intrinsics held; the result's own
+    state gives the centre). With n residuals and cost C0 there, the likelihood-ratio statistic
+    ``n (C+ + C- - 2 C0) / (2 C0)`` (in residual variances, as ``distortion_statistic``) is
+    ``step^2 / sigma^2`` for a quadratic profile. The step starts at 1 % and is rescaled once or
+    twice so that the statistic is near ``target`` (3 sigma: the robust loss has not yet flattened
+    the profile, nor the adjustment's tolerance blurred it). Returns sigma as a fraction of the
+    focal (the formal one: correlated localisation errors make the true spread larger), or inf
+    where even ``max_step`` leaves the profile flat (statistic below 1: the data do not determine
+    the focal to that). Costs two to six adjustments.
+    """
+    from glob3r_ns.bundle_adjustment import bundle_adjust
+
+    held = replace(_held(ba), function_tolerance=min(ba.function_tolerance, 1e-9))
+    centre = bundle_adjust(poses, cameras, camera_of_image, points, tracks, held)
+    n = 2 * int(np.isfinite(centre.residuals).all(1).sum())
+    c0 = centre.final_cost
+    if not (np.isfinite(c0) and c0 > 0 and n > 0):
+        return float("nan")
+
+    def statistic(step: float) -> float:
+        sides = []
+        for sign in (1.0, -1.0):
+            cams = replace(centre.cameras, params=np.array(centre.cameras.params))
+            cams.params[camera, :2] *= 1.0 + sign * step
+            sides.append(bundle_adjust(centre.poses, cams, camera_of_image, centre.points, tracks, held).final_cost)
+        return float(n * (sides[0] + sides[1] - 2.0 * c0) / (2.0 * c0))
+
+    step, stat = 0.01, statistic(0.01)
+    for _ in range(2):
+        if 0.25 * target <= stat <= 4.0 * target or (step >= max_step and stat < target):
+            break
+        step = min(max_step, step * np.sqrt(target / stat)) if stat > 0 else max_step
+        stat = statistic(step)
+    if not stat >= 1.0:
+        return float("inf")
+    return float(step / np.sqrt(stat))
 
 
 def per_image_cameras(cameras: Cameras, camera_of_image: np.ndarray) -> Cameras:

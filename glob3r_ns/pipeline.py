@@ -139,7 +139,7 @@ class PipelineConfig:
     images) from trading focal and principal point for a wrong solution."""
     principal_point_max_offset: float = 0.05
     """Largest accepted principal-point offset from the image centre on each axis, as a fraction of
-    the image's size on that axis (the posed sets' true offsets are 0-1.6 %)."""
+    the image's size on that axis (the posed sets' true offsets are 0-3.2 %)."""
     depth: bool = True
     """Compute dense depth + confidence for every registered image (multi-view stereo, or the
     learned frontend's depth aligned and checked) and write it (depth/, confidence/, dense_pc.ply)."""

@@ -523,3 +523,31 @@ def test_a_camera_is_split_only_where_its_two_focals_differ(zoom, monkeypatch):
         assert split is not None and "1.30x" in split[1]
         np.testing.assert_array_equal(split[0].camera_of_image, np.arange(12) % 2)
 
+
+def test_focal_uncertainty_predicts_the_spread_of_the_focal_over_noise():
+    """The profile's sigma of the focal on an orbit (12 images, 0.3 px noise) against the focal
+    errors of eight adjustments with the noise drawn again: their RMS is within a factor of 1.6 of
+    the mean sigma, and half the noise gives half the sigma (noise well inside the robust loss's
+    1 px scale, where the cost is near quadratic)."""
+    from glob3r_ns.intrinsics import focal_uncertainty
+
+    sc = make_scene(12, 30, views_per_point=4, noise_px=0.0, seed=5)
+    truth = sc.cameras.params[0, 0]
+
+    def trial(noise: float, seed: int) -> tuple[float, float]:
+        rng = np.random.default_rng(100 + seed)
+        tr = sc.tracks
+        tracks = Tracks(tr.image_ids, tr.point_ids, tr.uv + rng.normal(0, noise, tr.uv.shape), tr.confidence,
+                        tr.num_points)
+        poses, cameras, X = perturb(sc, seed=seed)
+        ba = replace(BAConfig(), refine_distortion=False)
+        fit = bundle_adjust(poses, cameras, sc.camera_of_image, X, tracks, ba)
+        sigma = focal_uncertainty(fit.poses, fit.cameras, sc.camera_of_image, fit.points, tracks, ba)
+        return fit.cameras.params[0, 0] / truth - 1.0, sigma
+
+    runs = np.array([trial(0.3, s) for s in range(8)])
+    rms, sigma = float(np.sqrt(np.mean(runs[:, 0] ** 2))), float(np.mean(runs[:, 1]))
+    assert 0 < sigma < 0.01 and 1 / 1.6 < rms / sigma < 1.6, (rms, sigma, runs)
+    assert np.ptp(runs[:, 1]) < 0.3 * sigma
+    half = np.mean([trial(0.15, s)[1] for s in range(2)])
+    assert half / sigma == pytest.approx(0.5, rel=0.15), (half, sigma)
