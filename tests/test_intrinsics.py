@@ -32,6 +32,39 @@ from tests.test_bundle_adjustment import make_scene, perturb
 torch.set_num_threads(1)
 
 
+def _blank_images(n: int):
+    """An ``ImageSet`` of n black 640x480 frames of one camera (for the pipeline's checks)."""
+    from glob3r_ns.types import ImageSet
+
+    return ImageSet(
+        images=[np.zeros((480, 640, 3), np.uint8)] * n,
+        names=[f"frame_{i}.png" for i in range(n)],
+        root=Path("."),
+        camera_of_image=np.zeros(n, np.int64),
+        original_sizes=np.array([[640, 480]] * n),
+        scales=np.ones(n),
+        ordered=True,
+    )
+
+
+def _every_other_zoomed(zoom: float):
+    """An exact 12-image orbit whose odd images are taken at ``zoom`` x the focal, 0.5 px noise:
+    (scene, tracks)."""
+    from glob3r_ns.geometry import project
+
+    sc = make_scene(12, 40, noise_px=0.0, seed=2)
+    tr = sc.tracks
+    X = np.einsum("oij,oj->oi", sc.poses.R[tr.image_ids], sc.points[tr.point_ids]) + sc.poses.t[tr.image_ids]
+    uv = np.zeros_like(tr.uv)
+    for i in range(12):
+        p = np.array(sc.cameras.params[0])
+        p[:2] *= zoom if i % 2 else 1.0
+        on = tr.image_ids == i
+        uv[on] = project(X[on], p)
+    uv += np.random.default_rng(3).normal(0.0, 0.5, uv.shape)
+    return sc, Tracks(tr.image_ids, tr.point_ids, uv, tr.confidence, tr.num_points)
+
+
 @pytest.mark.parametrize("bad", [np.nan, np.inf])
 def test_bundle_adjustment_from_a_non_finite_cost_is_not_converged(bad):
     sc = make_scene(8, 30, noise_px=0.5, seed=4)
@@ -96,17 +129,8 @@ def test_image_with_random_matches_is_unregistered_after_refinement():
     assert "inlier observations" in lost[3]
 
     from glob3r_ns.pipeline import _unregister_unsupported
-    from glob3r_ns.types import ImageSet
 
-    images = ImageSet(
-        images=[np.zeros((480, 640, 3), np.uint8)] * 8,
-        names=[f"frame_{i}.png" for i in range(8)],
-        root=Path("."),
-        camera_of_image=np.zeros(8, np.int64),
-        original_sizes=np.array([[640, 480]] * 8),
-        scales=np.ones(8),
-        ordered=True,
-    )
+    images = _blank_images(8)
     out, why = _unregister_unsupported(ref, images, PipelineConfig())
     assert list(why) == [3]
     assert not out.poses.registered[3] and out.poses.registered.sum() == 7
@@ -172,19 +196,7 @@ def test_focal_split_finds_the_images_that_zoomed():
     the one camera into exactly those images and the others, the new camera at ~1.3x the focal."""
     from types import SimpleNamespace
 
-    from glob3r_ns.geometry import project
-
-    sc = make_scene(12, 40, noise_px=0.0, seed=2)
-    tr = sc.tracks
-    X = np.einsum("oij,oj->oi", sc.poses.R[tr.image_ids], sc.points[tr.point_ids]) + sc.poses.t[tr.image_ids]
-    uv = np.zeros_like(tr.uv)
-    for i in range(12):
-        p = np.array(sc.cameras.params[0])
-        p[:2] *= 1.3 if i % 2 else 1.0
-        on = tr.image_ids == i
-        uv[on] = project(X[on], p)
-    uv += np.random.default_rng(3).normal(0.0, 0.5, uv.shape)
-    tracks = Tracks(tr.image_ids, tr.point_ids, uv, tr.confidence, tr.num_points)
+    sc, tracks = _every_other_zoomed(1.3)
     ref = SimpleNamespace(poses=sc.poses, cameras=sc.cameras, points=sc.points, tracks=tracks)
     split, cameras, gap = focal_split(ref, sc.camera_of_image, BAConfig())
     np.testing.assert_array_equal(split, np.arange(12) % 2)
@@ -485,20 +497,8 @@ def test_a_camera_is_split_only_where_its_two_focals_differ(zoom, monkeypatch):
     with 5 % more inlier observations (which the extra freedom can buy: kitti_short_straight with
     a 760 px SIFT copy once split 5 frames off at 1.00x for +2.2 %)."""
     from glob3r_ns import pipeline
-    from glob3r_ns.geometry import project
-    from glob3r_ns.types import ImageSet
 
-    sc = make_scene(12, 40, noise_px=0.0, seed=2)
-    tr = sc.tracks
-    X = np.einsum("oij,oj->oi", sc.poses.R[tr.image_ids], sc.points[tr.point_ids]) + sc.poses.t[tr.image_ids]
-    uv = np.zeros_like(tr.uv)
-    for i in range(12):
-        p = np.array(sc.cameras.params[0])
-        p[:2] *= zoom if i % 2 else 1.0
-        on = tr.image_ids == i
-        uv[on] = project(X[on], p)
-    uv += np.random.default_rng(3).normal(0.0, 0.5, uv.shape)
-    tracks = Tracks(tr.image_ids, tr.point_ids, uv, tr.confidence, tr.num_points)
+    sc, tracks = _every_other_zoomed(zoom)
     config = PipelineConfig(depth=False)
     ref = refine(sc.poses, sc.cameras, sc.camera_of_image, sc.points, tracks, config.refinement)
     counted = pipeline.kept_observations
@@ -506,15 +506,7 @@ def test_a_camera_is_split_only_where_its_two_focals_differ(zoom, monkeypatch):
         pipeline, "kept_observations",
         lambda r, t: int(counted(r, t) * (1.05 if r.cameras.num_cameras == 2 else 1.0)),
     )
-    images = ImageSet(
-        images=[np.zeros((480, 640, 3), np.uint8)] * 12,
-        names=[f"frame_{i}.png" for i in range(12)],
-        root=Path("."),
-        camera_of_image=np.zeros(12, np.int64),
-        original_sizes=np.array([[640, 480]] * 12),
-        scales=np.ones(12),
-        ordered=True,
-    )
+    images = _blank_images(12)
     gain, split = pipeline._focals_differ(ref, images, tracks, sc.points, config.refinement, config.refinement.ba, config)
     assert gain >= 0.04
     if zoom == 1.0:
