@@ -352,11 +352,13 @@ def _focals_differ(
     gain = n_two / max(n_ref, 1) - 1.0
     tolerance = config.intrinsics_selection.free_inlier_tolerance
     new = cameras.num_cameras - 1
-    old = int(images.camera_of_image[np.flatnonzero(split == new)[0]])
-    ratio = two.cameras.params[new, 0] / two.cameras.params[old, 0]
+    upper = np.flatnonzero(split == new)  # empty where the proposal split off no image
+    old = int(images.camera_of_image[upper[0]]) if upper.size else new
+    ratio = two.cameras.params[new, 0] / two.cameras.params[old, 0] if upper.size else float("nan")
     # two focals that agree within the precision a freed focal is resolved to (the fixed-point
     # check's spread) are one lens: the extra observations are the extra freedom's, not a zoom's
-    # (measured on kitti_short_straight with a 760 px SIFT copy: 5 of 51 frames at 1.00x, +2.2 %)
+    # (measured on kitti_short_straight with a 760 px SIFT copy: 5 of 51 frames at 1.00x, +2.2 %);
+    # NaN (nothing split off, or a non-finite focal) is no split either
     same = not abs(np.log(ratio)) > config.intrinsics_selection.max_focal_spread
     if same or camera_problems(two.cameras, config.intrinsics_selection) or not n_two > (1.0 + tolerance) * n_ref:
         logger.info("one focal per camera: split at a gap of %.1f %% between the images' own focals, "
