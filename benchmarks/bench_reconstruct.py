@@ -96,7 +96,8 @@ def _worker(method: str, image_dir: Path) -> dict:
         if rec.num_registered >= 2:
             sigma = focal_uncertainty(rec.poses, rec.cameras, rec.camera_of_image, rec.points, rec.tracks,
                                       config.refinement.ba)
-            info["focal_sigma"] = sigma if np.isfinite(sigma) else None
+            if not np.isnan(sigma):  # NaN: no finite cost to profile; inf (flat) is written as None
+                info["focal_sigma"] = None if np.isinf(sigma) else sigma
     else:
         from glob3r_ns.evaluation.colmap_baseline import run_colmap
 

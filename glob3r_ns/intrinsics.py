@@ -386,7 +386,8 @@ def focal_split(ref: RefineResult, camera_of_image: np.ndarray, ba: BAConfig, ma
     split them; the camera with the widest gap is split there. Returns ``(camera_of_image, cameras,
     gap)``: the new (N,) camera index (the upper group gets camera C; unregistered images keep
     their camera), the C + 1 cameras (the new one a copy of the split camera at the ratio of the
-    groups' median focals) and the gap as a ratio; None when no camera has two registered images.
+    groups' median focals) and the gap as a ratio; None when no camera has two registered images,
+    or the widest gap is none (every image at the same focal: pure rotation, a static camera).
     Whether to take the split is the caller's test (``pipeline._focals_differ``): here the
     per-image focals also absorb each image's own systematic errors (a rolling shutter:
     tum_fr1_rpy spreads 0.75-1.13x), so a gap proves nothing by itself.
@@ -417,6 +418,8 @@ def focal_split(ref: RefineResult, camera_of_image: np.ndarray, ba: BAConfig, ma
     c, gap, cut = best
     upper = (cams == c) & reg & (log_f > cut)
     lower = (cams == c) & reg & ~upper
+    if not (upper.any() and lower.any()):  # every image at one focal (no gap): nothing to split
+        return None
     split = np.array(cams)
     split[upper] = ref.cameras.num_cameras
     params = np.concatenate([ref.cameras.params, ref.cameras.params[c : c + 1]])

@@ -352,13 +352,13 @@ def _focals_differ(
     gain = n_two / max(n_ref, 1) - 1.0
     tolerance = config.intrinsics_selection.free_inlier_tolerance
     new = cameras.num_cameras - 1
-    upper = np.flatnonzero(split == new)  # empty where the proposal split off no image
-    old = int(images.camera_of_image[upper[0]]) if upper.size else new
-    ratio = two.cameras.params[new, 0] / two.cameras.params[old, 0] if upper.size else float("nan")
+    upper = np.flatnonzero(split == new)  # the images split off (never none: ``focal_split``)
+    old = int(images.camera_of_image[upper[0]])
+    ratio = two.cameras.params[new, 0] / two.cameras.params[old, 0]
     # two focals that agree within the precision a freed focal is resolved to (the fixed-point
     # check's spread) are one lens: the extra observations are the extra freedom's, not a zoom's
     # (measured on kitti_short_straight with a 760 px SIFT copy: 5 of 51 frames at 1.00x, +2.2 %);
-    # NaN (nothing split off, or a non-finite focal) is no split either
+    # a non-finite focal (NaN ratio) is no split either
     same = not abs(np.log(ratio)) > config.intrinsics_selection.max_focal_spread
     if same or camera_problems(two.cameras, config.intrinsics_selection) or not n_two > (1.0 + tolerance) * n_ref:
         logger.info("one focal per camera: split at a gap of %.1f %% between the images' own focals, "
@@ -369,7 +369,7 @@ def _focals_differ(
         priors = np.append(priors, priors[old])
     why = (
         f"the images of a camera do not share one focal length (a zoom, or two lenses of one image size "
-        f"without EXIF focal): {int(np.sum(split == new))} of them at {ratio:.2f}x the focal of the other "
+        f"without EXIF focal): {upper.size} of them at {ratio:.2f}x the focal of the other "
         f"{int(np.sum(split == old))} keep {n_two} inlier observations against {n_ref} with one focal, so they "
         "were reconstructed again as a camera of their own (--pipeline.no-shared-intrinsics gives every "
         "image its own)"
